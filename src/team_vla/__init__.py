@@ -1,0 +1,26 @@
+"""team-vla: training-free visual-token compression for Vision-Language-Action policies.
+
+>>> import team_vla
+>>> model = team_vla.OpenVLAOFT.from_pretrained("/path/to/openvla-oft-libero")  # doctest: +SKIP
+>>> team_vla.compress(model, "libero_spatial")  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from team_vla.compress import TeamCompressor, compress, compressed
+from team_vla.config import TeamConfig
+
+__version__ = "0.1.0"
+
+__all__ = ["TeamConfig", "TeamCompressor", "compress", "compressed", "OpenVLAOFT", "__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    # The model pulls in timm; import it only when asked for.
+    if name == "OpenVLAOFT":
+        from team_vla.models.openvla_oft import OpenVLAOFT
+
+        return OpenVLAOFT
+    raise AttributeError(f"module 'team_vla' has no attribute {name!r}")

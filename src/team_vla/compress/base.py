@@ -1,0 +1,168 @@
+"""The one interface between a model's backbone loop and a token-compression method.
+
+A model that supports compression runs its decoder layers as an explicit loop and calls,
+for each forward pass::
+
+    state = compressor.before_backbone(state)          # once, on the layer-0 input
+    for i, layer in enumerate(layers):
+        state = compressor.before_layer(i, state)      # every layer, usually a no-op
+        state = layer(state, want_attention=i in compressor.attention_layers,
+                      kv_hook=compressor if i in compressor.kv_layers else None)
+        if i in compressor.attention_layers:
+            compressor.after_attention(i, attention_probs, state)
+
+so that every method (TEAM, FastV, ToMe, VLA-Cache, ...) plugs into every model without the
+model knowing the method, and no method knows a model's token offsets: roles come from the
+:class:`~team_vla.compress.layout.TokenLayout` carried in the state.
+
+Hooks that a method needs, and what the model promises in return:
+
+* ``before_backbone`` / ``before_layer`` may return a state with fewer positions (pruning,
+  merging). The model re-derives the attention mask from ``state.layout.valid``, and the
+  RoPE angles from ``state.position_ids`` (original positions are kept, so RoPE sees gaps).
+* ``attention_layers``: layers whose attention probabilities (B, H, S, S) the method needs
+  (FastV, SparseVLM). Only those layers leave SDPA for an explicit softmax.
+* ``kv_layers`` + ``transform_kv``: a method may replace keys/values of a layer (KV reuse as
+  in VLA-Cache) without the model changing.
+* ``reset``: the model's owner calls it at an episode boundary, for methods that keep state
+  across frames (VLA-Cache, SpecPrune-VLA).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from team_vla.compress.layout import Role, TokenLayout, gather_tokens
+
+
+@dataclass
+class SequenceState:
+    """What flows through the backbone loop.
+
+    Attributes:
+        hidden: (B, S, D) hidden states entering the next layer.
+        position_ids: (B, S) long, the original position of each token (RoPE input).
+        layout: roles of the S positions.
+        extras: model inputs a method may read (e.g. ``pixel_values`` for frame-difference
+            methods). Never modified by the model after the call starts.
+    """
+
+    hidden: Tensor
+    position_ids: Tensor
+    layout: TokenLayout
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        b, s = self.hidden.shape[:2]
+        if self.position_ids.shape != (b, s):
+            raise ValueError(
+                f"position_ids has shape {tuple(self.position_ids.shape)}, expected {(b, s)}"
+            )
+        if self.layout.roles.shape != (b, s):
+            raise ValueError(
+                f"layout covers {tuple(self.layout.roles.shape)}, hidden states are {(b, s)}"
+            )
+
+    @property
+    def valid(self) -> Tensor:
+        return self.layout.valid
+
+    def select(self, keep: Tensor) -> "SequenceState":
+        """Keep the positions where ``keep`` (B, S) is True; rows are packed and padded."""
+        index, valid = self.layout.pack_index(keep)
+        if index.shape[1] == self.hidden.shape[1] and bool(valid.all()) and bool(
+            (index == torch.arange(index.shape[1], device=index.device)).all()
+        ):
+            return self  # nothing removed: keep the very same tensors (bit-identical path)
+        hidden = gather_tokens(self.hidden, index)
+        hidden = torch.where(valid.unsqueeze(-1), hidden, torch.zeros_like(hidden))
+        position_ids = torch.where(valid, gather_tokens(self.position_ids, index), 0)
+        return replace(self, hidden=hidden, position_ids=position_ids, layout=self.layout.gather(index, valid))
+
+
+@dataclass
+class CompressionStats:
+    """Accounting of the last forward pass (per sample where it varies)."""
+
+    visual_in: list[int] = field(default_factory=list)
+    visual_after_stage1: list[list[int]] = field(default_factory=list)  # [sample][view]
+    visual_after_stage2: list[int] = field(default_factory=list)
+    seq_len_per_layer: list[list[int]] = field(default_factory=list)  # [layer][sample]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    kept_patches: list[list[list[int]]] = field(default_factory=list)  # [sample][view] -> patch ids
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "visual_in": self.visual_in,
+            "visual_after_stage1": self.visual_after_stage1,
+            "visual_after_stage2": self.visual_after_stage2,
+            "seq_len_per_layer": self.seq_len_per_layer,
+            "timings_ms": dict(self.timings_ms),
+        }
+
+
+class Compressor:
+    """Base class: the identity method. Subclasses override the hooks they need."""
+
+    name: str = "none"
+    #: layers whose attention probabilities the method needs (the model computes them only there)
+    attention_layers: frozenset[int] = frozenset()
+    #: layers whose keys/values the method may rewrite through :meth:`transform_kv`
+    kv_layers: frozenset[int] = frozenset()
+
+    def __init__(self) -> None:
+        self.stats = CompressionStats()
+
+    # -- lifecycle -------------------------------------------------------------------
+    def check_model(self, num_layers: int) -> None:
+        """Raise ``ValueError`` if this method cannot run on a backbone of ``num_layers``."""
+
+    def reset(self) -> None:
+        """Forget per-episode state (called between episodes)."""
+
+    def begin(self, state: SequenceState) -> None:
+        """Start accounting a new forward pass."""
+        self.stats = CompressionStats()
+        self.stats.visual_in = state.layout.count(Role.VISUAL).tolist()
+
+    # -- hooks -------------------------------------------------------------------------
+    def before_backbone(self, state: SequenceState) -> SequenceState:
+        return state
+
+    def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
+        return state
+
+    def after_attention(self, layer: int, probs: Tensor, state: SequenceState) -> None:
+        """Receive (B, H, S, S) attention probabilities of ``layer`` (rows: queries)."""
+
+    def transform_kv(
+        self, layer: int, key: Tensor, value: Tensor, state: SequenceState
+    ) -> tuple[Tensor, Tensor]:
+        return key, value
+
+    def end(self, state: SequenceState) -> None:
+        """Called after the last layer (before the final norm)."""
+
+
+class Timer:
+    """Wall-clock timer for a method's own overhead (synchronises CUDA if in use)."""
+
+    def __init__(self, stats: CompressionStats, key: str, device: torch.device) -> None:
+        self.stats, self.key, self.device = stats, key, device
+
+    def __enter__(self) -> "Timer":
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        dt = (time.perf_counter() - self.t0) * 1e3
+        self.stats.timings_ms[self.key] = self.stats.timings_ms.get(self.key, 0.0) + dt

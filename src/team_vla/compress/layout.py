@@ -1,0 +1,216 @@
+"""Token layout: which position of a backbone sequence plays which role.
+
+Every compressor asks the layout, never a hard-coded offset, where the visual tokens of each
+view are, which tokens are the instruction, and which positions the action head reads. When
+a compressor drops or merges tokens, the layout is carried along by the same gather, so the
+read-out still finds its positions whatever was removed.
+
+Batches are *padded*: each sample keeps its own tokens, packed to the left in their original
+order, and the row is padded on the right up to the longest sample (role ``PAD``). The
+backbone masks padded keys; padded queries compute garbage that nobody reads.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, replace
+from typing import Iterable, Sequence
+
+import torch
+from torch import Tensor
+
+
+class Role(enum.IntEnum):
+    """Role of one sequence position."""
+
+    PAD = 0
+    BOS = 1
+    VISUAL = 2
+    PROPRIO = 3
+    TEMPLATE = 4  # prompt words that are not the task instruction ("In: What action ...")
+    INSTRUCTION = 5  # the task text inside the prompt
+    ACTION = 6  # action placeholders
+    STOP = 7
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A run of ``length`` positions with one role (``view`` set for visual runs)."""
+
+    role: Role
+    length: int
+    view: int = -1
+    readout: bool = False
+
+
+@dataclass(frozen=True)
+class TokenLayout:
+    """Per-position roles of a (B, S) sequence.
+
+    Attributes:
+        roles: (B, S) long, a :class:`Role` per position.
+        views: (B, S) long, view index of visual positions, -1 elsewhere.
+        patches: (B, S) long, patch index (row-major in its view's grid) of visual
+            positions, -1 elsewhere.
+        readout: (B, S) bool, the positions whose final hidden states the action head reads,
+            in order.
+        num_views: views in the uncompressed input.
+        grid: patches per side of each view's square grid.
+    """
+
+    roles: Tensor
+    views: Tensor
+    patches: Tensor
+    readout: Tensor
+    num_views: int
+    grid: int
+
+    def __post_init__(self) -> None:
+        shape = self.roles.shape
+        if self.roles.dim() != 2:
+            raise ValueError(f"layout.roles must be (B, S), got shape {tuple(shape)}")
+        for name in ("views", "patches", "readout"):
+            t = getattr(self, name)
+            if t.shape != shape:
+                raise ValueError(f"layout.{name} has shape {tuple(t.shape)}, expected {tuple(shape)}")
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_segments(
+        cls, rows: Sequence[Sequence[Segment]], grid: int, device: torch.device | str | None = None
+    ) -> "TokenLayout":
+        """Build a layout from one list of segments per sample (rows padded on the right)."""
+        if not rows:
+            raise ValueError("layout needs at least one sample, got 0 rows")
+        lengths = [sum(s.length for s in row) for row in rows]
+        width = max(lengths)
+        batch = len(rows)
+        roles = torch.full((batch, width), int(Role.PAD), dtype=torch.long)
+        views = torch.full((batch, width), -1, dtype=torch.long)
+        patches = torch.full((batch, width), -1, dtype=torch.long)
+        readout = torch.zeros((batch, width), dtype=torch.bool)
+        num_views = 0
+        for b, row in enumerate(rows):
+            at = 0
+            for seg in row:
+                if seg.length < 0:
+                    raise ValueError(f"segment length must be >= 0, got {seg.length}")
+                end = at + seg.length
+                roles[b, at:end] = int(seg.role)
+                if seg.role == Role.VISUAL:
+                    if seg.length != grid * grid:
+                        raise ValueError(
+                            f"a visual segment must hold grid*grid = {grid * grid} patches, got {seg.length}"
+                        )
+                    views[b, at:end] = seg.view
+                    patches[b, at:end] = torch.arange(seg.length)
+                    num_views = max(num_views, seg.view + 1)
+                if seg.readout:
+                    readout[b, at:end] = True
+                at = end
+        return cls(roles.to(device), views.to(device), patches.to(device), readout.to(device), num_views, grid)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def batch_size(self) -> int:
+        return self.roles.shape[0]
+
+    @property
+    def seq_len(self) -> int:
+        return self.roles.shape[1]
+
+    @property
+    def valid(self) -> Tensor:
+        """(B, S) bool: real tokens (not padding)."""
+        return self.roles != int(Role.PAD)
+
+    def mask(self, *roles: Role) -> Tensor:
+        """(B, S) bool: positions whose role is any of ``roles``."""
+        out = torch.zeros_like(self.roles, dtype=torch.bool)
+        for r in roles:
+            out |= self.roles == int(r)
+        return out
+
+    @property
+    def visual(self) -> Tensor:
+        return self.mask(Role.VISUAL)
+
+    def lengths(self) -> Tensor:
+        """(B,) number of real tokens per sample."""
+        return self.valid.sum(dim=1)
+
+    def count(self, *roles: Role) -> Tensor:
+        """(B,) number of positions with any of ``roles`` per sample."""
+        return self.mask(*roles).sum(dim=1)
+
+    def visual_per_view(self) -> Tensor:
+        """(B, V) number of visual tokens left in each view."""
+        onehot = torch.nn.functional.one_hot(self.views.clamp(min=0), self.num_views).bool()
+        onehot &= self.visual.unsqueeze(-1)
+        return onehot.sum(dim=1)
+
+    @property
+    def readout_count(self) -> Tensor:
+        return self.readout.sum(dim=1)
+
+    # ------------------------------------------------------------------ transformation
+    def pack_index(self, keep: Tensor) -> tuple[Tensor, Tensor]:
+        """Index that packs the kept positions of each row to the left, order preserved.
+
+        Returns ``(index, valid)``: ``index`` (B, S') long into the old sequence (padded slots
+        point at position 0), ``valid`` (B, S') bool. S' is the largest kept count.
+        """
+        if keep.shape != self.roles.shape or keep.dtype != torch.bool:
+            raise ValueError(
+                f"keep must be a bool tensor of shape {tuple(self.roles.shape)}, "
+                f"got {keep.dtype} {tuple(keep.shape)}"
+            )
+        keep = keep & self.valid
+        counts = keep.sum(dim=1)
+        width = int(counts.max().item()) if counts.numel() else 0
+        # Stable sort puts kept positions first, each in original order.
+        order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :width]
+        valid = torch.arange(width, device=keep.device).unsqueeze(0) < counts.unsqueeze(1)
+        index = torch.where(valid, order, torch.zeros_like(order))
+        return index, valid
+
+    def gather(self, index: Tensor, valid: Tensor) -> "TokenLayout":
+        """The layout of the sequence ``old[:, index]`` with ``~valid`` slots as padding."""
+
+        def take(t: Tensor, fill: int | bool) -> Tensor:
+            out = torch.gather(t, 1, index)
+            return torch.where(valid, out, torch.full_like(out, fill))
+
+        return replace(
+            self,
+            roles=take(self.roles, int(Role.PAD)),
+            views=take(self.views, -1),
+            patches=take(self.patches, -1),
+            readout=take(self.readout, False),
+        )
+
+    def to(self, device: torch.device | str) -> "TokenLayout":
+        return replace(
+            self,
+            roles=self.roles.to(device),
+            views=self.views.to(device),
+            patches=self.patches.to(device),
+            readout=self.readout.to(device),
+        )
+
+
+def gather_tokens(x: Tensor, index: Tensor) -> Tensor:
+    """``x[b, index[b]]`` for a (B, S, ...) tensor and a (B, S') index."""
+    if x.dim() == 2:
+        return torch.gather(x, 1, index)
+    expanded = index.reshape(*index.shape, *([1] * (x.dim() - 2))).expand(*index.shape, *x.shape[2:])
+    return torch.gather(x, 1, expanded)
+
+
+def roles_of(layout: TokenLayout, b: int) -> list[Role]:
+    """Roles of sample ``b`` as a list (for debugging and docs)."""
+    return [Role(int(r)) for r in layout.roles[b].tolist()]
+
+
+def as_roles(values: Iterable[int]) -> tuple[Role, ...]:
+    return tuple(Role(int(v)) for v in values)
