@@ -55,7 +55,11 @@ def _sparse_flips(mask: Tensor, sparse: Tensor, kernel_size: int, generator: tor
     # grid is never a candidate).
     empty = (~mask).reshape(n, 1, p, p).to(torch.float32)
     cand = F.unfold(empty, k, padding=k // 2) > 0.5  # (n, k*k, p*p)
-    scores = torch.rand(cand.shape, generator=generator, device=mask.device)
+    # One draw per sample, in batch order: a batch of B consumes the generator exactly as B
+    # consecutive single-sample calls do, so batching never changes a sample's kept set.
+    scores = torch.cat(
+        [torch.rand((v, k * k, p * p), generator=generator, device=mask.device) for _ in range(b)]
+    )
     scores = torch.where(cand, scores, torch.full_like(scores, -1.0))
     choice = scores.argmax(dim=1)  # (n, p*p) window offset per position
     has_candidate = cand.any(dim=1)
@@ -82,7 +86,8 @@ def expand_mask(
         kernel_size: odd window size k >= 1.
         tau: density threshold >= 0 (dense: F > tau, sparse: 0 < F < tau).
         generator: source of the sparse expansion's randomness (on the mask's device);
-            draws happen only when ``tau > 1``, so ``tau <= 1`` never consumes it.
+            draws happen only when ``tau > 1``, so ``tau <= 1`` never consumes it. Samples
+            draw in batch order, so a batch equals consecutive single-sample calls.
     """
     b, v, p = _check_mask(mask)
     k = check_kernel_size(kernel_size)
