@@ -1,0 +1,230 @@
+"""FLOPs of an OpenVLA-OFT forward pass at given token counts, per stage.
+
+Two independent counts that must agree:
+
+* :func:`analytic_flops` from closed forms (matmuls only: 2 FLOPs per multiply-add; norms,
+  activations, softmax and RoPE are ignored, as ``FlopCounterMode`` ignores them);
+* :func:`counted_flops` with ``torch.utils.flop_counter.FlopCounterMode`` running each stage
+  on the **meta** device (no memory, no weights), at the same token counts.
+
+A compressed forward is described by its sequence length entering each decoder layer
+(``seq_len_per_layer``, what the compressor's accounting records), so any method's
+FLOPs come out of the same function.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
+
+
+@dataclass(frozen=True)
+class TowerDims:
+    """What a ViT tower's FLOPs depend on."""
+
+    embed_dim: int
+    blocks_run: int
+    mlp_hidden: int
+    tokens: int  # patches + prefix tokens
+    patches: int
+    patch_size: int
+    in_chans: int = 3
+
+
+@dataclass
+class StageFlops:
+    """FLOPs per stage of one forward pass (batch 1)."""
+
+    vision: float = 0.0
+    projector: float = 0.0
+    proprio: float = 0.0
+    backbone_layers: list[float] = field(default_factory=list)
+    head: float = 0.0
+    method: float = 0.0  # the compression method's own matmuls (see team_method_flops)
+
+    @property
+    def backbone(self) -> float:
+        return float(sum(self.backbone_layers))
+
+    @property
+    def total(self) -> float:
+        return self.vision + self.projector + self.proprio + self.backbone + self.head + self.method
+
+    def as_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["backbone"] = self.backbone
+        out["total"] = self.total
+        return out
+
+
+# ----------------------------------------------------------------------------- closed forms
+def vit_flops(t: TowerDims) -> float:
+    """Patch embedding + the blocks that run (attention + MLP), one image."""
+    patch = 2.0 * t.patches * (t.in_chans * t.patch_size**2) * t.embed_dim
+    n, d = t.tokens, t.embed_dim
+    block = 2.0 * n * (4 * d * d + 2 * d * t.mlp_hidden) + 4.0 * n * n * d
+    return patch + t.blocks_run * block
+
+
+def llama_layer_flops(n: int, hidden: int, intermediate: int, heads: int, kv_heads: int) -> float:
+    """One decoder layer at ``n`` tokens: q/o + k/v projections, SwiGLU MLP, QK^T and AV."""
+    kv_dim = hidden * kv_heads // heads
+    proj = 2.0 * n * (2 * hidden * hidden + 2 * hidden * kv_dim)
+    mlp = 2.0 * n * 3 * hidden * intermediate
+    attn = 4.0 * n * n * hidden
+    return proj + mlp + attn
+
+
+def projector_flops(patches: int, vision_dim: int, llm_dim: int) -> float:
+    mid = 4 * vision_dim
+    return 2.0 * patches * (vision_dim * mid + mid * llm_dim + llm_dim * llm_dim)
+
+
+def proprio_flops(proprio_dim: int, llm_dim: int) -> float:
+    return 2.0 * (proprio_dim * llm_dim + llm_dim * llm_dim)
+
+
+def head_flops(chunk: int, action_dim: int, llm_dim: int, blocks: int = 2) -> float:
+    """L1 head: Linear(action_dim * D -> D), ``blocks`` x Linear(D -> D), Linear(D -> action_dim)."""
+    return 2.0 * chunk * (action_dim * llm_dim * llm_dim + blocks * llm_dim * llm_dim + llm_dim * action_dim)
+
+
+def team_method_flops(
+    text_tokens: int, visual: int, kept: int, merge_budget: int | None, guides: int, hidden: int
+) -> float:
+    """TEAM's own matmuls: stage-1 cosines (text x all patches) and, when ``kept > M``, the
+    stage-2 ranking (kept x guides), similarities (targets x sources) and the merge itself."""
+    flops = 2.0 * text_tokens * visual * hidden
+    if merge_budget is not None and kept > merge_budget:
+        targets = kept - merge_budget
+        flops += 2.0 * kept * guides * hidden + 4.0 * targets * merge_budget * hidden
+    return flops
+
+
+def tower_dims(tower: nn.Module, blocks_run: int) -> TowerDims:
+    """Read a timm ViT's dimensions (works on the meta device)."""
+    embed = tower.patch_embed
+    patch_size = int(embed.patch_size[0])
+    patches = int(embed.num_patches)
+    fc1 = tower.blocks[0].mlp.fc1
+    return TowerDims(
+        embed_dim=int(tower.embed_dim),
+        blocks_run=blocks_run,
+        mlp_hidden=int(fc1.out_features),
+        tokens=patches + int(getattr(tower, "num_prefix_tokens", 0)),
+        patches=patches,
+        patch_size=patch_size,
+    )
+
+
+def analytic_flops(
+    towers: list[TowerDims],
+    num_images: int,
+    seq_len_per_layer: list[int],
+    hidden: int,
+    intermediate: int,
+    heads: int,
+    kv_heads: int,
+    proprio_dim: int = 8,
+    chunk: int = 8,
+    action_dim: int = 7,
+) -> StageFlops:
+    """Per-stage FLOPs of one sample with the given sequence length entering each layer."""
+    vision_dim = sum(t.embed_dim for t in towers)
+    patches = towers[0].patches * num_images
+    return StageFlops(
+        vision=num_images * sum(vit_flops(t) for t in towers),
+        projector=projector_flops(patches, vision_dim, hidden),
+        proprio=proprio_flops(proprio_dim, hidden),
+        backbone_layers=[llama_layer_flops(n, hidden, intermediate, heads, kv_heads) for n in seq_len_per_layer],
+        head=head_flops(chunk, action_dim, hidden),
+    )
+
+
+# ----------------------------------------------------------------------------- counted
+def count_flops(module: nn.Module, *inputs: Any, **kwargs: Any) -> float:
+    """FLOPs of ``module(*inputs, **kwargs)`` as counted by FlopCounterMode."""
+    counter = FlopCounterMode(display=False)
+    with torch.no_grad(), counter:
+        module(*inputs, **kwargs)
+    return float(counter.get_total_flops())
+
+
+def token_counts(
+    full_len: int, visual_full: int, kept_stage1: int, merge_budget: int | None, merge_layer: int, num_layers: int
+) -> list[int]:
+    """Sequence length entering each layer for a TEAM-like two-stage schedule (one sample)."""
+    non_visual = full_len - visual_full
+    first = non_visual + kept_stage1
+    if merge_budget is None:
+        return [first] * num_layers
+    after = non_visual + min(merge_budget, kept_stage1)
+    return [first if i < merge_layer else after for i in range(num_layers)]
+
+
+# ----------------------------------------------------------------------------- OpenVLA-OFT
+def oft_meta_model(config: Any) -> nn.Module:
+    """OpenVLA-OFT built on the meta device (no memory), for counting."""
+    from team_vla.models.openvla_oft import OpenVLAOFT
+
+    with torch.device("meta"):
+        return OpenVLAOFT(config)
+
+
+def oft_analytic_flops(model: nn.Module, seq_len_per_layer: list[int]) -> StageFlops:
+    """Closed-form per-stage FLOPs of ``model`` (any device, meta included)."""
+    cfg = model.config
+    vis = model.vision_backbone
+    towers = [tower_dims(t, len(t.blocks)) for t in (vis.featurizer, vis.fused_featurizer)]
+    text = cfg.text
+    return analytic_flops(
+        towers,
+        cfg.num_images,
+        seq_len_per_layer,
+        text.hidden_size,
+        text.intermediate_size,
+        text.num_attention_heads,
+        text.num_key_value_heads,
+        cfg.proprio_dim,
+        cfg.chunk,
+        cfg.action_dim,
+    )
+
+
+def oft_counted_flops(model: nn.Module, seq_len_per_layer: list[int]) -> StageFlops:
+    """Per-stage FLOPs of ``model`` (built on meta) counted by FlopCounterMode.
+
+    Each decoder layer runs at its own sequence length with no padding mask (the SDPA
+    path), which is what a batch-1 compressed forward executes.
+    """
+    from team_vla.models.openvla_oft.backbone import rope_cos_sin
+
+    cfg = model.config
+    device, dtype = torch.device("meta"), torch.float32
+    d = cfg.text.hidden_size
+    size = model.vision_backbone.image_size
+    pixels = torch.empty(1, 6 * cfg.num_images, size, size, device=device, dtype=dtype)
+    patches = cfg.num_images * model.vision_backbone.patches_per_image
+    features = torch.empty(1, patches, model.vision_backbone.embed_dim, device=device, dtype=dtype)
+    flops = StageFlops(
+        vision=count_flops(model.vision_backbone, pixels),
+        projector=count_flops(model.projector, features),
+        proprio=count_flops(model.proprio_projector, torch.empty(1, cfg.proprio_dim, device=device, dtype=dtype)),
+        head=count_flops(model.action_head, torch.empty(1, cfg.chunk * cfg.action_dim, d, device=device, dtype=dtype)),
+    )
+    layers = model.language_model.model.layers
+    if len(seq_len_per_layer) != len(layers):
+        raise ValueError(f"seq_len_per_layer needs {len(layers)} entries (one per layer), got {len(seq_len_per_layer)}")
+    per_length: dict[int, float] = {}
+    for n in seq_len_per_layer:
+        if n not in per_length:  # all layers have the same shape: count each length once
+            x = torch.empty(1, n, d, device=device, dtype=dtype)
+            pos = torch.arange(n, device=device).unsqueeze(0)
+            cos, sin = rope_cos_sin(pos, cfg.text.head_dim, cfg.text.rope_theta, dtype)
+            per_length[n] = count_flops(layers[0], x, cos, sin, (None, None))
+        flops.backbone_layers.append(per_length[n])
+    return flops
