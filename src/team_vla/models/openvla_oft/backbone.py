@@ -1,0 +1,249 @@
+"""The Llama-2 backbone of OpenVLA-OFT with bidirectional attention, as an explicit loop.
+
+Why our own decoder layer (about 80 lines) instead of ``transformers``' ``LlamaDecoderLayer``:
+
+* The compressor contract (``team_vla.compress.base``) needs hook points *inside* attention:
+  keys/values after RoPE (``transform_kv``) and, for chosen layers only, the explicit
+  attention probabilities. transformers' layer exposes neither without monkey-patching its
+  attention interface, and its forward signature (position embeddings, cache objects,
+  mask conventions) changed several times across 4.x/5.x; we would be chasing it.
+* The official model is *bidirectional*, which stock transformers Llama is not: it needs a
+  hand-made 4-D mask on every call, and a bool 4-D mask is silently wrong in its eager path.
+* The maths is small and fixed: RMSNorm (float32 inside), RoPE with cos/sin computed in
+  float32 from the position ids and cast to the activation dtype, SDPA with
+  ``attn_mask=None, is_causal=False`` when nothing is padded (the fast kernel, and what the
+  official code runs), SwiGLU MLP. Parameter names equal the checkpoint's
+  (``layers.N.self_attn.q_proj.weight``, ``mlp.gate_proj.weight``, ``input_layernorm.weight``),
+  so the released weights load without renaming.
+
+The loop follows ``team_vla.compress.base`` exactly: ``begin``, ``before_backbone``, then per
+layer ``before_layer`` -> (mask and RoPE re-derived from the returned state) -> layer (with
+``transform_kv`` / explicit probabilities where asked) -> ``after_attention``; then ``end``
+and the final RMSNorm. There are no vocabulary logits.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Callable
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from team_vla.compress.base import CompressionStats, Compressor, SequenceState
+from team_vla.models.openvla_oft.config import LlamaTextConfig
+
+__all__ = [
+    "RMSNorm",
+    "rope_cos_sin",
+    "apply_rope",
+    "LlamaAttention",
+    "LlamaMLP",
+    "LlamaDecoderLayer",
+    "LlamaBackbone",
+    "key_padding_masks",
+]
+
+KVHook = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
+
+
+class RMSNorm(nn.Module):
+    """Llama RMSNorm: normalise in float32, cast back, then scale."""
+
+    def __init__(self, dim: int, eps: float) -> None:
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        dtype = x.dtype
+        h = x.float()
+        h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + self.eps)
+        return self.weight * h.to(dtype)
+
+
+def rope_cos_sin(position_ids: Tensor, head_dim: int, theta: float, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """(B, S) positions -> cos, sin of shape (B, S, head_dim), computed in float32."""
+    exponent = torch.arange(0, head_dim, 2, dtype=torch.int64, device=position_ids.device).float() / head_dim
+    inv_freq = 1.0 / (theta**exponent)
+    freqs = position_ids.float()[:, :, None] * inv_freq[None, None, :]
+    emb = torch.cat([freqs, freqs], dim=-1)
+    return emb.cos().to(dtype), emb.sin().to(dtype)
+
+
+def _rotate_half(x: Tensor) -> Tensor:
+    half = x.shape[-1] // 2
+    return torch.cat([-x[..., half:], x[..., :half]], dim=-1)
+
+
+def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Rotate (B, H, S, hd) queries or keys by (B, S, hd) angles."""
+    cos, sin = cos.unsqueeze(1), sin.unsqueeze(1)
+    return x * cos + _rotate_half(x) * sin
+
+
+def key_padding_masks(valid: Tensor, dtype: torch.dtype) -> tuple[Tensor | None, Tensor | None]:
+    """(B, S) real-token mask -> (bool SDPA mask, additive mask), both (B, 1, 1, S); None if no padding.
+
+    Only padded *keys* are masked (as the official fork does): every query, padded or not,
+    attends to all real tokens, so no row is empty and nothing becomes NaN.
+    """
+    if bool(valid.all()):
+        return None, None
+    bool_mask = valid[:, None, None, :]
+    additive = torch.zeros(bool_mask.shape, dtype=dtype, device=valid.device)
+    additive.masked_fill_(~bool_mask, torch.finfo(dtype).min)
+    return bool_mask, additive
+
+
+class LlamaAttention(nn.Module):
+    """Multi-head (optionally grouped-query) attention with RoPE, no causal mask."""
+
+    def __init__(self, cfg: LlamaTextConfig) -> None:
+        super().__init__()
+        self.num_heads, self.num_kv_heads, self.head_dim = cfg.num_attention_heads, cfg.num_key_value_heads, cfg.head_dim
+        d, bias = cfg.hidden_size, cfg.attention_bias
+        self.q_proj = nn.Linear(d, self.num_heads * self.head_dim, bias=bias)
+        self.k_proj = nn.Linear(d, self.num_kv_heads * self.head_dim, bias=bias)
+        self.v_proj = nn.Linear(d, self.num_kv_heads * self.head_dim, bias=bias)
+        self.o_proj = nn.Linear(self.num_heads * self.head_dim, d, bias=bias)
+
+    def forward(
+        self,
+        x: Tensor,
+        cos: Tensor,
+        sin: Tensor,
+        masks: tuple[Tensor | None, Tensor | None],
+        want_probs: bool = False,
+        kv_hook: KVHook | None = None,
+    ) -> tuple[Tensor, Tensor | None]:
+        b, s, _ = x.shape
+        q = self.q_proj(x).view(b, s, self.num_heads, self.head_dim).transpose(1, 2)
+        k = self.k_proj(x).view(b, s, self.num_kv_heads, self.head_dim).transpose(1, 2)
+        v = self.v_proj(x).view(b, s, self.num_kv_heads, self.head_dim).transpose(1, 2)
+        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        if kv_hook is not None:
+            k2, v2 = kv_hook(k, v)
+            if k2.shape != k.shape or v2.shape != v.shape:
+                raise ValueError(
+                    f"transform_kv must keep key/value shapes {tuple(k.shape)}, got {tuple(k2.shape)}/{tuple(v2.shape)}"
+                )
+            k, v = k2, v2
+        if self.num_kv_heads != self.num_heads:
+            rep = self.num_heads // self.num_kv_heads
+            k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
+        probs = None
+        if want_probs:
+            scores = torch.matmul(q, k.transpose(2, 3)) / (self.head_dim**0.5)
+            if masks[1] is not None:
+                scores = scores + masks[1]
+            probs = F.softmax(scores, dim=-1, dtype=torch.float32).to(q.dtype)
+            out = torch.matmul(probs, v)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=masks[0], dropout_p=0.0, is_causal=False)
+        out = out.transpose(1, 2).reshape(b, s, self.num_heads * self.head_dim)
+        return self.o_proj(out), probs
+
+
+class LlamaMLP(nn.Module):
+    """SwiGLU: ``down(silu(gate(x)) * up(x))``."""
+
+    def __init__(self, cfg: LlamaTextConfig) -> None:
+        super().__init__()
+        self.gate_proj = nn.Linear(cfg.hidden_size, cfg.intermediate_size, bias=False)
+        self.up_proj = nn.Linear(cfg.hidden_size, cfg.intermediate_size, bias=False)
+        self.down_proj = nn.Linear(cfg.intermediate_size, cfg.hidden_size, bias=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.down_proj(F.silu(self.gate_proj(x)) * self.up_proj(x))
+
+
+class LlamaDecoderLayer(nn.Module):
+    """Pre-norm residual block: attention then MLP."""
+
+    def __init__(self, cfg: LlamaTextConfig) -> None:
+        super().__init__()
+        self.self_attn = LlamaAttention(cfg)
+        self.mlp = LlamaMLP(cfg)
+        self.input_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+        self.post_attention_layernorm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+
+    def forward(
+        self,
+        x: Tensor,
+        cos: Tensor,
+        sin: Tensor,
+        masks: tuple[Tensor | None, Tensor | None],
+        want_probs: bool = False,
+        kv_hook: KVHook | None = None,
+    ) -> tuple[Tensor, Tensor | None]:
+        h, probs = self.self_attn(self.input_layernorm(x), cos, sin, masks, want_probs, kv_hook)
+        x = x + h
+        x = x + self.mlp(self.post_attention_layernorm(x))
+        return x, probs
+
+
+class LlamaBackbone(nn.Module):
+    """Token embeddings, decoder layers and the final norm (the checkpoint's ``language_model.model``)."""
+
+    def __init__(self, cfg: LlamaTextConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.embed_tokens = nn.Embedding(cfg.vocab_size, cfg.hidden_size)
+        self.layers = nn.ModuleList([LlamaDecoderLayer(cfg) for _ in range(cfg.num_hidden_layers)])
+        self.norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
+
+    def forward(
+        self, state: SequenceState, compressor: Compressor, layer_stats: CompressionStats | None = None
+    ) -> SequenceState:
+        """Run the compressor contract over all layers; returns the state after the final norm.
+
+        ``layer_stats``: when given, the wall time of each layer (hook included) is added
+        under ``backbone.layerNN`` (for benchmarks; synchronises CUDA per layer).
+        """
+        cfg = self.cfg
+        compressor.begin(state)
+        state = compressor.before_backbone(state)
+        pos_seen: Tensor | None = None
+        layout_seen = None
+        cos = sin = None
+        masks: tuple[Tensor | None, Tensor | None] = (None, None)
+        for i, layer in enumerate(self.layers):
+            t0 = _clock(state.hidden) if layer_stats is not None else 0.0
+            state = compressor.before_layer(i, state)
+            compressor.stats.seq_len_per_layer.append(state.layout.lengths().tolist())
+            if state.position_ids is not pos_seen:  # re-derive RoPE only when a hook changed S
+                cos, sin = rope_cos_sin(state.position_ids, cfg.head_dim, cfg.rope_theta, state.hidden.dtype)
+                pos_seen = state.position_ids
+            if state.layout is not layout_seen:
+                masks = key_padding_masks(state.layout.valid, state.hidden.dtype)
+                layout_seen = state.layout
+            want = i in compressor.attention_layers
+            hook = None
+            if i in compressor.kv_layers:
+                hook = _kv_hook(compressor, i, state)
+            hidden, probs = layer(state.hidden, cos, sin, masks, want_probs=want, kv_hook=hook)
+            state = replace(state, hidden=hidden)
+            if want:
+                compressor.after_attention(i, probs, state)
+            if layer_stats is not None:
+                dt = (_clock(state.hidden) - t0) * 1e3
+                key = f"backbone.layer{i:02d}"
+                layer_stats.timings_ms[key] = layer_stats.timings_ms.get(key, 0.0) + dt
+        compressor.end(state)
+        return replace(state, hidden=self.norm(state.hidden))
+
+
+def _kv_hook(compressor: Compressor, layer: int, state: SequenceState) -> KVHook:
+    def hook(k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+        return compressor.transform_kv(layer, k, v, state)
+
+    return hook
+
+
+def _clock(ref: Tensor) -> float:
+    if ref.device.type == "cuda":
+        torch.cuda.synchronize(ref.device)
+    return time.perf_counter()

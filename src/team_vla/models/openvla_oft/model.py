@@ -1,0 +1,404 @@
+"""OpenVLA-OFT (LIBERO, L1 regression) as one ``nn.Module`` with two entry points.
+
+* :meth:`OpenVLAOFT.forward_tokens`: tensors in (``input_ids``, ``pixel_values``,
+  normalised ``proprio``), normalised actions and hidden states out.
+* :meth:`OpenVLAOFT.predict_action`: raw uint8 camera frames, task text and the raw robot
+  state in, an un-normalised ``chunk x action_dim`` numpy array out (through the processor).
+
+Module names equal the official checkpoint names (``vision_backbone.featurizer.*``,
+``projector.*``, ``language_model.model.*``, and the heads' bare names under
+``action_head.*`` / ``proprio_projector.*``). The backbone loop follows the compressor
+contract of :mod:`team_vla.compress.base`; ``self.compressor`` is the identity by default.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
+from team_vla.compress.layout import TokenLayout
+from team_vla.models.openvla_oft import checkpoint as ckpt
+from team_vla.models.openvla_oft.backbone import LlamaBackbone
+from team_vla.models.openvla_oft.config import OFTConfig
+from team_vla.models.openvla_oft.heads import L1RegressionActionHead
+from team_vla.models.openvla_oft.projector import FusedProjector, ProprioProjector
+from team_vla.models.openvla_oft.recipe import recipe_tensor
+from team_vla.models.openvla_oft.sequence import assemble_sequence, split_prompts
+from team_vla.models.openvla_oft.stats import (
+    normalize_proprio,
+    resolve_unnorm_key,
+    synthetic_libero_stats,
+    unnormalize_actions,
+)
+from team_vla.models.openvla_oft.vision import FusedVisionBackbone
+
+__all__ = ["OFTOutput", "OpenVLAOFT"]
+
+# Models with more parameters than this get the fast (pool-tiled) random fill by default.
+_FAST_INIT_THRESHOLD = 300_000_000
+_POOL_SIZE = 4_194_319  # prime, so tiled rows do not repeat with a power-of-two period
+
+
+@dataclass
+class OFTOutput:
+    """What one forward pass returns (tensors in the model's dtype)."""
+
+    normalized_actions: Tensor  # (B, chunk, action_dim)
+    actions_hidden_states: Tensor  # (B, chunk * action_dim, D): the read-out
+    final_hidden_states: Tensor  # (B, S, D) after the final norm (compressed, padded sequence)
+    projected_patch_embeddings: Tensor  # (B, V * grid^2, D)
+    proprio_embedding: Tensor  # (B, D)
+    layout: TokenLayout  # layout of final_hidden_states
+    inputs_embeds: Tensor  # (B, S0, D) the layer-0 input before any compression
+    vision_features: Tensor  # (B, V * grid^2, D_vision) the projector input
+
+
+class LanguageModel(nn.Module):
+    """Container so that parameter names read ``language_model.model.*`` as in the checkpoint."""
+
+    def __init__(self, config: OFTConfig) -> None:
+        super().__init__()
+        self.model = LlamaBackbone(config.text)
+
+
+class OpenVLAOFT(nn.Module):
+    """The clean-room OpenVLA-OFT policy."""
+
+    def __init__(self, config: OFTConfig) -> None:
+        super().__init__()
+        self.config = config
+        d = config.text.hidden_size
+        self.vision_backbone = FusedVisionBackbone(config)
+        self.projector = FusedProjector(self.vision_backbone.embed_dim, d)
+        self.language_model = LanguageModel(config)
+        self.action_head = L1RegressionActionHead(d, d, config.action_dim, config.chunk, config.action_head_blocks)
+        self.proprio_projector = ProprioProjector(config.proprio_dim, d)
+        self._compressor: Compressor = Compressor()
+        self.last_stats: CompressionStats = CompressionStats()
+        self.profile_layers = False  # time each decoder layer into last_stats (benchmarks)
+        self.norm_stats: dict[str, Any] = {}
+        self.default_unnorm_key: str | None = None
+        self._processor: Any = None
+        self._processor_error: str | None = "no processor attached"
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def compressor(self) -> Compressor:
+        return self._compressor
+
+    @compressor.setter
+    def compressor(self, value: Compressor) -> None:
+        if not isinstance(value, Compressor):
+            raise ValueError(f"compressor must be a team_vla Compressor, got {type(value).__name__}")
+        value.check_model(self.num_backbone_layers)
+        self._compressor = value
+
+    @property
+    def processor(self) -> Any:
+        if self._processor is None:
+            raise FileNotFoundError(f"predict_action needs a processor: {self._processor_error}")
+        return self._processor
+
+    @processor.setter
+    def processor(self, value: Any) -> None:
+        self._processor, self._processor_error = value, None if value is not None else "processor set to None"
+
+    @property
+    def num_backbone_layers(self) -> int:
+        """Decoder layers (what ``Compressor.check_model`` and ``team_vla.compress`` check)."""
+        return self.config.text.num_hidden_layers
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.language_model.model.embed_tokens.weight.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.language_model.model.embed_tokens.weight.device
+
+    def reset(self) -> None:
+        """Episode boundary: forget per-episode compressor state."""
+        self._compressor.reset()
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def random(
+        cls,
+        config: OFTConfig,
+        seed: int = 0,
+        dtype: torch.dtype = torch.float32,
+        device: str | torch.device = "cpu",
+        fast: bool | None = None,
+    ) -> "OpenVLAOFT":
+        """Deterministic random weights for tests and benchmarks.
+
+        With ``fast=False`` each tensor follows the golden recipe (seed 0 gives exactly the
+        README's weights, so a random model equals a recipe checkpoint). ``fast=True`` (the
+        default above 3e8 parameters) fills tensors from one shared pool of normal samples
+        with the recipe's scales: deterministic and seconds for 7B, good for timing only.
+        """
+        if not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+        with torch.device("meta"):
+            model = cls(config)
+        model = model.to(dtype=dtype).to_empty(device=torch.device(device))
+        n = sum(p.numel() for p in model.parameters())
+        use_fast = n > _FAST_INIT_THRESHOLD if fast is None else fast
+        pool = _normal_pool(seed, torch.device(device)) if use_fast else None
+        with torch.no_grad():
+            for full_name, p in model.named_parameters():
+                name = _recipe_name(full_name)
+                if pool is None:
+                    p.copy_(recipe_tensor(name, p.shape, seed))
+                else:
+                    _fill_from_pool(p, name, pool)
+        buffers = [name for name, _ in model.named_buffers()]
+        if buffers:  # to_empty leaves buffers uninitialised; the model is designed to have none
+            raise ValueError(f"random init cannot fill buffers {buffers}")
+        model.eval().requires_grad_(False)
+        model.norm_stats = synthetic_libero_stats()
+        model._attach_synthetic_processor()
+        return model
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        path: str | Path,
+        dtype: torch.dtype = torch.bfloat16,
+        device: str | torch.device = "cpu",
+        unnorm_key: str | None = None,
+        num_images: int | None = None,
+    ) -> "OpenVLAOFT":
+        """Load an official checkpoint folder strictly and read-only (see :mod:`.checkpoint`).
+
+        The model is built on the meta device and the tensors are assigned, so peak memory is
+        about one copy of the weights. Without tokenizer files the model still loads;
+        :meth:`predict_action` then says which files are missing.
+        """
+        if dtype not in (torch.float32, torch.bfloat16, torch.float16):
+            raise ValueError(f"dtype must be torch.float32, torch.bfloat16 or torch.float16, got {dtype}")
+        device = torch.device(device)
+        files = ckpt.locate_files(path)
+        config = ckpt.read_config(files, num_images=num_images)
+        stats = ckpt.read_statistics(files, config)
+        if unnorm_key is not None:
+            resolve_unnorm_key(stats, unnorm_key)
+        with torch.device("meta"):
+            model = cls(config)
+        ckpt.load_weights(model, files, dtype, device)
+        model.eval().requires_grad_(False)
+        model.norm_stats = stats
+        model.default_unnorm_key = unnorm_key
+        model._attach_folder_processor(files.folder)
+        return model
+
+    def _attach_synthetic_processor(self) -> None:
+        try:
+            from team_vla.models.openvla_oft.processor import OFTProcessor
+
+            self._processor = OFTProcessor.synthetic(
+                self.config.text.vocab_size, num_images=self.config.num_images, image_size=self.vision_backbone.image_size
+            )
+            self._processor_error = None
+        except ImportError as e:  # the processor module is optional for the low-level entry
+            self._processor, self._processor_error = None, f"cannot import the OFT processor ({e})"
+
+    def _attach_folder_processor(self, folder: Path) -> None:
+        try:
+            from team_vla.models.openvla_oft.processor import OFTProcessor
+
+            self._processor = OFTProcessor.from_pretrained(
+                folder, num_images=self.config.num_images, image_size=self.vision_backbone.image_size
+            )
+            self._processor_error = None
+        except FileNotFoundError as e:
+            self._processor, self._processor_error = None, f"the checkpoint has no tokenizer: {e}"
+        except ImportError as e:
+            self._processor, self._processor_error = None, f"cannot import the OFT processor ({e})"
+
+    # ------------------------------------------------------------------ low-level entry
+    def forward(self, *args: Any, **kwargs: Any) -> OFTOutput:
+        return self.forward_tokens(*args, **kwargs)
+
+    @torch.inference_mode()
+    def forward_tokens(
+        self,
+        input_ids: Tensor,
+        pixel_values: Tensor,
+        proprio: Tensor,
+        attention_mask: Tensor | None = None,
+        instruction_mask: Tensor | None = None,
+    ) -> OFTOutput:
+        """Normalised actions and hidden states for a (right-padded) batch.
+
+        Args:
+            input_ids: (B, T) prompt ids starting with BOS (29871 is appended if missing).
+            pixel_values: (B, 6 * V, H, W), per view [tower-0 RGB, tower-1 RGB].
+            proprio: (B, proprio_dim) *normalised* state.
+            attention_mask: (B, T) ones then zeros per row; None = no padding.
+            instruction_mask: (B, T) bool, True on task-text tokens (from the processor);
+                None = the default of :func:`.sequence.default_prompt_roles`.
+        """
+        cfg = self.config
+        dev, dtype = self.device, self.dtype
+        if pixel_values.dim() != 4 or pixel_values.shape[0] != input_ids.shape[0]:
+            raise ValueError(
+                f"pixel_values must be (B={input_ids.shape[0]}, {6 * cfg.num_images}, H, W), "
+                f"got {tuple(pixel_values.shape)}"
+            )
+        b = input_ids.shape[0]
+        if proprio.dim() == 1 and b == 1:
+            proprio = proprio[None]
+        if tuple(proprio.shape) != (b, cfg.proprio_dim):
+            raise ValueError(f"proprio must have shape {(b, cfg.proprio_dim)}, got {tuple(proprio.shape)}")
+        rows = split_prompts(input_ids, attention_mask, instruction_mask, cfg.text.bos_token_id)
+        for i, r in enumerate(rows):
+            bad = [t for t in r.ids if not 0 <= t < cfg.text.vocab_size]
+            if bad:
+                raise ValueError(f"input_ids row {i} holds ids outside [0, {cfg.text.vocab_size}): {bad[:5]}")
+        timing = CompressionStats()
+        pixel_values = pixel_values.to(device=dev, dtype=dtype)
+        with Timer(timing, "vision", dev):
+            features = self.vision_backbone(pixel_values)
+        with Timer(timing, "projector", dev):
+            patches = self.projector(features)
+            proprio_emb = self.proprio_projector(proprio.to(device=dev, dtype=dtype))
+        lm = self.language_model.model
+        with Timer(timing, "backbone", dev):
+            ids = [torch.tensor(r.ids, dtype=torch.long, device=dev) for r in rows]
+            flat = lm.embed_tokens(torch.cat(ids + [torch.tensor([cfg.text.eos_token_id], device=dev)]))
+            token_emb = list(torch.split(flat[:-1], [len(r.ids) for r in rows]))
+            hidden, position_ids, layout = assemble_sequence(
+                rows, token_emb, patches, proprio_emb, flat[-1], cfg.num_readout, self.vision_backbone.grid
+            )
+            state = SequenceState(hidden, position_ids, layout, extras={"pixel_values": pixel_values})
+            state = lm(state, self._compressor, timing if self.profile_layers else None)
+            readout = state.layout.readout
+            counts = readout.sum(dim=1).tolist()
+            if any(c != cfg.num_readout for c in counts):
+                raise ValueError(
+                    f"each sample must keep exactly {cfg.num_readout} read-out positions, got {counts} "
+                    f"(a compressor removed or added read-out tokens)"
+                )
+            actions_hidden = state.hidden[readout].reshape(b, cfg.num_readout, -1)
+        with Timer(timing, "head", dev):
+            normalized = self.action_head(actions_hidden)
+        stats = self._compressor.stats
+        stats.timings_ms.update(timing.timings_ms)
+        self.last_stats = stats
+        return OFTOutput(
+            normalized_actions=normalized,
+            actions_hidden_states=actions_hidden,
+            final_hidden_states=state.hidden,
+            projected_patch_embeddings=patches,
+            proprio_embedding=proprio_emb,
+            layout=state.layout,
+            inputs_embeds=hidden,
+            vision_features=features,
+        )
+
+    # ------------------------------------------------------------------ statistics
+    def resolve_unnorm_key(self, unnorm_key: str | None = None) -> str:
+        return resolve_unnorm_key(self.norm_stats, unnorm_key if unnorm_key is not None else self.default_unnorm_key)
+
+    def normalize_proprio(self, raw: np.ndarray, unnorm_key: str | None = None) -> np.ndarray:
+        """Raw robot state (..., proprio_dim) -> bounds_q99 normalised, float64."""
+        key = self.resolve_unnorm_key(unnorm_key)
+        return normalize_proprio(raw, self.norm_stats[key]["proprio"])
+
+    def unnormalize_actions(self, normalized: np.ndarray, unnorm_key: str | None = None) -> np.ndarray:
+        """Normalised actions (..., action_dim) -> dataset units, float64 (gripper unchanged)."""
+        key = self.resolve_unnorm_key(unnorm_key)
+        return unnormalize_actions(normalized, self.norm_stats[key]["action"])
+
+    # ------------------------------------------------------------------ high-level entry
+    def predict_action(
+        self,
+        images: Sequence[np.ndarray] | Sequence[Sequence[np.ndarray]],
+        instruction: str | Sequence[str],
+        proprio: np.ndarray | Sequence[float],
+        unnorm_key: str | None = None,
+    ) -> np.ndarray:
+        """Un-normalised action chunk(s) from raw frames, task text and the raw robot state.
+
+        Args:
+            images: one sample: a list of ``num_images`` uint8 H x W x 3 frames (agent view,
+                wrist view) as the environment renders them; a batch: a list of such lists.
+            instruction: the task text (str), or one per sample (list of str).
+            proprio: raw state ``(proprio_dim,)`` or ``(B, proprio_dim)`` (LIBERO: eef pos 3,
+                axis-angle 3, gripper qpos 2); normalised here with the q01/q99 bounds.
+            unnorm_key: dataset statistics key (default: the loader's key or the only one).
+
+        Returns:
+            float64 ``(chunk, action_dim)``, or ``(B, chunk, action_dim)`` for a batch.
+        """
+        key = self.resolve_unnorm_key(unnorm_key)
+        single = isinstance(instruction, str)
+        if single:
+            batch_images, instructions = [list(images)], [instruction]  # type: ignore[arg-type]
+        else:
+            batch_images, instructions = [list(v) for v in images], list(instruction)  # type: ignore[union-attr]
+            if len(batch_images) != len(instructions):
+                raise ValueError(f"images has {len(batch_images)} samples but instruction has {len(instructions)}")
+        for i, views in enumerate(batch_images):
+            if len(views) != self.config.num_images:
+                raise ValueError(f"sample {i} has {len(views)} views, the model expects {self.config.num_images}")
+        raw = np.asarray(proprio, dtype=np.float64)
+        if raw.ndim == 1:
+            raw = raw[None]
+        if raw.shape != (len(instructions), self.config.proprio_dim):
+            raise ValueError(
+                f"proprio must have shape ({self.config.proprio_dim},) or ({len(instructions)}, "
+                f"{self.config.proprio_dim}), got {np.asarray(proprio).shape}"
+            )
+        proc = self.processor(batch_images, instructions)
+        prop = torch.from_numpy(self.normalize_proprio(raw, key)).to(torch.float32)
+        out = self.forward_tokens(
+            proc["input_ids"],
+            proc["pixel_values"],
+            prop,
+            attention_mask=proc.get("attention_mask"),
+            instruction_mask=proc.get("instruction_mask"),
+        )
+        normalized = out.normalized_actions.float().cpu().numpy()
+        actions = self.unnormalize_actions(normalized, key)
+        return actions[0] if single else actions
+
+
+def _recipe_name(full_name: str) -> str:
+    """Checkpoint name used to seed a parameter (heads use their bare names)."""
+    group, _, rest = full_name.partition(".")
+    return rest if group in ("action_head", "proprio_projector") else full_name
+
+
+def _normal_pool(seed: int, device: torch.device) -> Tensor:
+    g = torch.Generator().manual_seed(zlib.crc32(f"pool#{seed}".encode()))
+    return torch.randn(_POOL_SIZE, generator=g).to(device)
+
+
+def _fill_from_pool(p: Tensor, name: str, pool: Tensor) -> None:
+    """Recipe scales, values tiled from ``pool`` starting at a name-dependent offset."""
+    flat = p.view(-1)
+    n = flat.numel()
+    start = zlib.crc32(name.encode()) % pool.numel()
+    at = 0
+    while at < n:
+        take = min(n - at, pool.numel() - start)
+        flat[at : at + take].copy_(pool[start : start + take])
+        at += take
+        start = 0
+    if p.dim() >= 2:
+        fan_in = math.prod(p.shape[1:]) if p.dim() == 4 else p.shape[-1]
+        p.mul_(1.0 / math.sqrt(fan_in))
+    elif name.endswith(".bias"):
+        p.mul_(0.02)
+    else:
+        p.mul_(0.1).add_(1.0)

@@ -1,0 +1,149 @@
+"""The layer-0 multimodal sequence of OpenVLA-OFT and its token layout.
+
+Per sample, in order (official layout, LIBERO: 1 + 512 + 1 + P + 56 + 1 positions)::
+
+    BOS | view-0 patches | view-1 patches | proprio | prompt after BOS (ends in 29871)
+        | chunk*action_dim action placeholders (exact zero embeddings) | stop token (id 2)
+
+The action head reads ``chunk * action_dim`` final hidden states starting one position left
+of the placeholders: the last prompt token plus all placeholders but the last. The layout
+marks exactly those positions as read-out, so pruning can never shift them.
+
+Batches with different prompt lengths arrive right-padded with an ``attention_mask``; each
+sample's sequence is built from its own real tokens and padded at the end (``Role.PAD``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from team_vla.compress.layout import Role, Segment, TokenLayout
+from team_vla.models.openvla_oft.config import PROMPT_END_TOKEN, TEMPLATE_SUFFIX
+
+__all__ = ["PromptRow", "split_prompts", "default_prompt_roles", "row_segments", "assemble_sequence"]
+
+
+@dataclass(frozen=True)
+class PromptRow:
+    """One sample's real prompt: ids (BOS first, 29871 last) and a role per id after BOS."""
+
+    ids: list[int]
+    roles: list[Role]
+
+
+def default_prompt_roles(ids_after_bos: list[int]) -> list[Role]:
+    """Roles when no ``instruction_mask`` is given.
+
+    Every token is INSTRUCTION except the trailing template suffix ``?\\nOut:`` + 29871
+    (ids ``TEMPLATE_SUFFIX``) when present, and in any case the final 29871 (the empty piece
+    is never task text). The leading template words ("In: What action should the robot take
+    to") cannot be told apart from the task by ids alone: pass the processor's
+    ``instruction_mask`` to exclude them.
+    """
+    n = len(ids_after_bos)
+    roles = [Role.INSTRUCTION] * n
+    k = len(TEMPLATE_SUFFIX)
+    if n >= k and tuple(ids_after_bos[-k:]) == TEMPLATE_SUFFIX:
+        roles[-k:] = [Role.TEMPLATE] * k
+    elif n and ids_after_bos[-1] == PROMPT_END_TOKEN:
+        roles[-1] = Role.TEMPLATE
+    return roles
+
+
+def split_prompts(
+    input_ids: Tensor, attention_mask: Tensor | None, instruction_mask: Tensor | None, bos_id: int
+) -> list[PromptRow]:
+    """Per-sample real prompts (29871 appended where missing) with their roles."""
+    if input_ids.dim() != 2 or input_ids.dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.bool):
+        raise ValueError(f"input_ids must be a (B, T) integer tensor, got {input_ids.dtype} {tuple(input_ids.shape)}")
+    b, t = input_ids.shape
+    if b < 1 or t < 1:
+        raise ValueError(f"input_ids must be non-empty, got shape {(b, t)}")
+    if attention_mask is None:
+        lengths = [t] * b
+    else:
+        if tuple(attention_mask.shape) != (b, t):
+            raise ValueError(f"attention_mask must have shape {(b, t)}, got {tuple(attention_mask.shape)}")
+        am = attention_mask.detach().to("cpu", torch.long)
+        if bool(((am != 0) & (am != 1)).any()):
+            raise ValueError("attention_mask must hold only 0 and 1")
+        lengths = am.sum(dim=1).tolist()
+        for i, n in enumerate(lengths):
+            if n < 1 or bool(am[i, :n].eq(0).any()) or bool(am[i, n:].ne(0).any()):
+                raise ValueError(
+                    f"attention_mask row {i} must be right-padded (ones, then zeros) with at least one 1, "
+                    f"got {am[i].tolist()}"
+                )
+    if instruction_mask is not None and tuple(instruction_mask.shape) != (b, t):
+        raise ValueError(f"instruction_mask must have shape {(b, t)}, got {tuple(instruction_mask.shape)}")
+    ids_all = input_ids.detach().to("cpu", torch.long).tolist()
+    inst_all = instruction_mask.detach().to("cpu", torch.bool).tolist() if instruction_mask is not None else None
+    rows = []
+    for i in range(b):
+        ids = ids_all[i][: lengths[i]]
+        if ids[0] != bos_id:
+            raise ValueError(f"input_ids row {i} must start with the BOS id {bos_id}, got {ids[0]}")
+        appended = ids[-1] != PROMPT_END_TOKEN
+        if appended:
+            ids = ids + [PROMPT_END_TOKEN]
+        if inst_all is None:
+            roles = default_prompt_roles(ids[1:])
+        else:
+            flags = inst_all[i][1 : lengths[i]] + ([False] if appended else [])
+            roles = [Role.INSTRUCTION if f else Role.TEMPLATE for f in flags]
+        rows.append(PromptRow(ids=ids, roles=roles))
+    return rows
+
+
+def row_segments(prompt_roles: list[Role], num_images: int, grid: int, num_readout: int) -> list[Segment]:
+    """Segments of one sample; read-out = last prompt token + first ``num_readout - 1`` placeholders."""
+    segs = [Segment(Role.BOS, 1)]
+    segs += [Segment(Role.VISUAL, grid * grid, view=v) for v in range(num_images)]
+    segs.append(Segment(Role.PROPRIO, 1))
+    body, last = prompt_roles[:-1], prompt_roles[-1]
+    start = 0
+    for j in range(1, len(body) + 1):  # runs of equal roles
+        if j == len(body) or body[j] != body[start]:
+            segs.append(Segment(body[start], j - start))
+            start = j
+    segs.append(Segment(last, 1, readout=True))
+    segs.append(Segment(Role.ACTION, num_readout - 1, readout=True))
+    segs.append(Segment(Role.ACTION, 1))
+    segs.append(Segment(Role.STOP, 1))
+    return segs
+
+
+def assemble_sequence(
+    rows: list[PromptRow],
+    token_embeddings: list[Tensor],
+    patches: Tensor,
+    proprio: Tensor,
+    stop_embedding: Tensor,
+    num_readout: int,
+    grid: int,
+) -> tuple[Tensor, Tensor, TokenLayout]:
+    """Layer-0 hidden states (B, S, D), position ids (B, S) and the layout.
+
+    ``token_embeddings[b]`` holds the embeddings of ``rows[b].ids`` (BOS first);
+    ``patches`` is (B, V * grid^2, D), ``proprio`` (B, D), ``stop_embedding`` (D,).
+    """
+    b, _, d = patches.shape
+    num_images = patches.shape[1] // (grid * grid)
+    zeros = torch.zeros(num_readout, d, dtype=patches.dtype, device=patches.device)
+    seqs = []
+    for i, row in enumerate(rows):
+        emb = token_embeddings[i]
+        seqs.append(torch.cat([emb[:1], patches[i], proprio[i : i + 1], emb[1:], zeros, stop_embedding[None]], dim=0))
+    width = max(s.shape[0] for s in seqs)
+    hidden = patches.new_zeros(b, width, d)
+    position_ids = torch.zeros(b, width, dtype=torch.long, device=patches.device)
+    for i, s in enumerate(seqs):
+        hidden[i, : s.shape[0]] = s
+        position_ids[i, : s.shape[0]] = torch.arange(s.shape[0], device=patches.device)
+    layout = TokenLayout.from_segments(
+        [row_segments(r.roles, num_images, grid, num_readout) for r in rows], grid=grid, device=patches.device
+    )
+    return hidden, position_ids, layout

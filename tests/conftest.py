@@ -1,0 +1,71 @@
+"""Shared fixtures: the golden folder and official-format checkpoint folders written once."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+
+def golden_path() -> Path:
+    """``$TEAM_VLA_GOLDEN_DIR``, else ``<repo>/../shared/reference/oft_golden``."""
+    env = os.environ.get("TEAM_VLA_GOLDEN_DIR")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "oft_golden"
+
+
+@pytest.fixture(scope="session")
+def golden_dir() -> Path:
+    """The golden folder; a test that needs it fails (never skips) when it is missing."""
+    path = golden_path()
+    if not (path / "README.md").is_file():
+        pytest.fail(
+            f"golden data not found at {path}: put shared/ beside the repository or set TEAM_VLA_GOLDEN_DIR",
+            pytrace=False,
+        )
+    return path
+
+
+def _write_case(golden: Path, case: str, folder: Path) -> Path:
+    from team_vla.models.openvla_oft.recipe import write_official_checkpoint
+
+    cfg = json.loads((golden / f"config_{case}.json").read_text())
+    return write_official_checkpoint(
+        folder,
+        cfg["state_dict"],
+        json.loads((golden / f"checkpoint_config_{case}.json").read_text()),
+        json.loads((golden / "norm_stats.json").read_text()),
+        shards=2,
+    )
+
+
+@pytest.fixture(scope="session")
+def write_golden_case(golden_dir: Path):
+    """``write(case, folder) -> folder``: a golden case's recipe weights as an official folder."""
+    return lambda case, folder: _write_case(golden_dir, case, Path(folder))
+
+
+@pytest.fixture(scope="session")
+def small_checkpoint(golden_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Recipe weights of the golden ``small`` case as an official checkpoint folder (no tokenizer)."""
+    return _write_case(golden_dir, "small", tmp_path_factory.mktemp("oft_small"))
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``OFTConfig.tiny()`` with recipe weights (= ``OpenVLAOFT.random(tiny, seed=0)``), 2 shards."""
+    from team_vla.models.openvla_oft import OFTConfig, write_official_checkpoint
+    from team_vla.models.openvla_oft.recipe import model_names_shapes
+    from team_vla.models.openvla_oft.stats import synthetic_libero_stats
+
+    config = OFTConfig.tiny()
+    return write_official_checkpoint(
+        tmp_path_factory.mktemp("oft_tiny"),
+        model_names_shapes(config),
+        config.to_checkpoint_dict(),
+        synthetic_libero_stats(),
+        shards=2,
+    )
