@@ -1,0 +1,175 @@
+"""Full OpenVLA-OFT vs TEAM, side by side in one run, on the real 7B shape (random weights).
+
+Every configuration runs on the *same* model instance (only the compressor changes), in
+interleaved rounds (full, team-a, team-b, ..., full, team-a, ...), so machine noise hits all
+of them alike. Timed: ``predict_action`` end to end (image pipeline, vision, projector,
+backbone with TEAM's own selection and merge inside, head, un-normalisation) and the
+backbone stage alone (which includes TEAM's stage-1 and stage-2 work). Reported per
+config: medians, speed-ups vs the full model, the FLOPs-ideal backbone speed-up at the
+token counts that actually ran, their ratio (how much of the ideal we realise), and TEAM's
+own overhead as a share of the full forward.
+
+    python benchmarks/team_speedup.py --json results/team_speedup.json          # 7B, bf16, CPU
+    python benchmarks/team_speedup.py --config tiny --repeats 3                   # smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from team_vla import TeamConfig, compress
+from team_vla.bench.flops import oft_analytic_flops, team_method_flops
+from team_vla.bench.timing import environment, write_json
+from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
+
+INSTRUCTION = "put both the alphabet soup and the tomato sauce in the basket"
+
+
+def configs(paper_kept: int, paper_m: int) -> dict[str, TeamConfig | None]:
+    """The full model, the paper-like token budget, and the four presets."""
+    out: dict[str, TeamConfig | None] = {"full": None}
+    # Random weights give random anchors, so the paper's average token count (196 kept after
+    # stage 1 at tau = 1, M = 80) is reproduced exactly with context sampling alone.
+    out[f"paper_budget_{paper_kept}_M{paper_m}"] = TeamConfig(
+        context_ratio=paper_kept / 512, use_anchors=False, merge_budget=paper_m
+    )
+    for name in TeamConfig.preset_names():
+        out[f"preset_{name}"] = TeamConfig.preset(name)
+    return out
+
+
+def make_inputs(seed: int) -> tuple[list[np.ndarray], np.ndarray]:
+    rng = np.random.default_rng(seed)
+    # Smooth synthetic frames (JPEG and the resize see realistic, not white-noise, content).
+    base = rng.integers(0, 256, size=(2, 16, 16, 3), dtype=np.uint8)
+    frames = [np.kron(b, np.ones((16, 16, 1), dtype=np.uint8)) for b in base]
+    proprio = rng.uniform(-0.5, 0.5, size=8)
+    return frames, proprio
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", choices=["full", "tiny"], default="full")
+    parser.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--repeats", type=int, default=5, help="timed rounds (median over them), >= 5 for reports")
+    parser.add_argument("--warmup", type=int, default=1, help="untimed rounds first")
+    parser.add_argument("--only", nargs="*", default=None, help="subset of config names (full always runs)")
+    parser.add_argument("--paper-kept", type=int, default=196)
+    parser.add_argument("--paper-m", type=int, default=80)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+
+    dtype = getattr(torch, args.dtype)
+    device = torch.device(args.device)
+    t0 = time.perf_counter()
+    cfg = OFTConfig.full_size() if args.config == "full" else OFTConfig.tiny()
+    model = OpenVLAOFT.random(cfg, seed=0, dtype=dtype).to(device).eval()
+    print(f"built {args.config} model in {time.perf_counter() - t0:.1f} s ({args.dtype}, {device})", flush=True)
+    frames, proprio = make_inputs(0)
+    methods = configs(args.paper_kept, args.paper_m)
+    if args.only:
+        methods = {k: v for k, v in methods.items() if k == "full" or k in args.only}
+    if cfg.text.num_hidden_layers <= 16:  # tiny models: merge in the middle
+        methods = {
+            k: (v.replace(merge_layer=cfg.text.num_hidden_layers // 2) if v is not None else None)
+            for k, v in methods.items()
+        }
+
+    samples: dict[str, dict[str, list[float]]] = {k: {"total": [], "backbone": [], "overhead": []} for k in methods}
+    tokens: dict[str, Any] = {}
+    for round_ in range(args.warmup + args.repeats):
+        for name, team in methods.items():
+            compress(model, team)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            t = time.perf_counter()
+            model.predict_action(frames, INSTRUCTION, proprio)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            total = time.perf_counter() - t
+            st = model.last_stats
+            if round_ < args.warmup:
+                continue
+            samples[name]["total"].append(total * 1e3)
+            samples[name]["backbone"].append(st.timings_ms["backbone"])
+            samples[name]["overhead"].append(st.timings_ms.get("stage1", 0.0) + st.timings_ms.get("stage2", 0.0))
+            tokens[name] = {
+                "visual_after_stage1": st.visual_after_stage1[0] if st.visual_after_stage1 else None,
+                "visual_after_stage2": st.visual_after_stage2[0] if st.visual_after_stage2 else None,
+                "seq_len_per_layer": [row[0] for row in st.seq_len_per_layer],
+            }
+        print(f"round {round_ + 1}/{args.warmup + args.repeats} done", flush=True)
+
+    full_total = statistics.median(samples["full"]["total"])
+    full_bb = statistics.median(samples["full"]["backbone"])
+    full_flops = oft_analytic_flops(model, tokens["full"]["seq_len_per_layer"]).backbone
+    n_instr = None
+    rows = []
+    print(
+        f"\n{'config':<30}{'kept1':>7}{'kept2':>7}{'total ms':>10}{'bb ms':>9}{'x total':>9}{'x bb':>7}"
+        f"{'x ideal':>9}{'real/ideal':>11}{'ovh ms':>8}{'ovh %':>7}"
+    )
+    for name in methods:
+        s = samples[name]
+        total, bb, ovh = (statistics.median(s[k]) for k in ("total", "backbone", "overhead"))
+        tk = tokens[name]
+        flops = oft_analytic_flops(model, tk["seq_len_per_layer"])
+        kept1 = sum(tk["visual_after_stage1"]) if tk["visual_after_stage1"] else 512
+        kept2 = tk["visual_after_stage2"] if tk["visual_after_stage2"] is not None else kept1
+        team = methods[name]
+        if team is not None:
+            n_instr = n_instr or int(model.processor([frames], [INSTRUCTION])["instruction_mask"].sum())
+            flops.method = team_method_flops(
+                n_instr, 512, kept1, team.merge_budget, n_instr + 56, cfg.text.hidden_size
+            )
+        ideal = full_flops / (flops.backbone + flops.method)
+        row = {
+            "config": name,
+            "team_config": team.to_dict() if team is not None else None,
+            "visual_after_stage1": kept1,
+            "visual_after_stage2": kept2,
+            "seq_len_per_layer": tk["seq_len_per_layer"],
+            "predict_action_ms": {"median": total, "samples": s["total"]},
+            "backbone_ms": {"median": bb, "samples": s["backbone"]},
+            "overhead_ms": {"median": ovh, "samples": s["overhead"]},
+            "speedup_predict_action": full_total / total,
+            "speedup_backbone": full_bb / bb,
+            "speedup_backbone_flops_ideal": ideal,
+            "realised_over_ideal": (full_bb / bb) / ideal,
+            "overhead_percent_of_full_forward": 100 * ovh / full_total,
+        }
+        rows.append(row)
+        print(
+            f"{name:<30}{kept1:>7}{kept2:>7}{total:>10.1f}{bb:>9.1f}{row['speedup_predict_action']:>8.2f}x"
+            f"{row['speedup_backbone']:>6.2f}x{ideal:>8.2f}x{row['realised_over_ideal']:>11.2f}{ovh:>8.2f}"
+            f"{row['overhead_percent_of_full_forward']:>6.2f}%"
+        )
+    print(
+        f"\n{args.repeats} timed rounds after {args.warmup} warm-up, interleaved; medians. 'x ideal' = backbone FLOPs"
+        " of the full model over TEAM's (its own matmuls included) at the token counts that ran."
+    )
+    write_json(
+        args.json,
+        {
+            "benchmark": "team_speedup",
+            "model": args.config,
+            "dtype": args.dtype,
+            "device": str(device),
+            "repeats": args.repeats,
+            "warmup": args.warmup,
+            "instruction": INSTRUCTION,
+            "rows": rows,
+            "env": environment(),
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
