@@ -165,14 +165,7 @@ class TokenLayout:
                 f"keep must be a bool tensor of shape {tuple(self.roles.shape)}, "
                 f"got {keep.dtype} {tuple(keep.shape)}"
             )
-        keep = keep & self.valid
-        counts = keep.sum(dim=1)
-        width = int(counts.max().item()) if counts.numel() else 0
-        # Stable sort puts kept positions first, each in original order.
-        order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :width]
-        valid = torch.arange(width, device=keep.device).unsqueeze(0) < counts.unsqueeze(1)
-        index = torch.where(valid, order, torch.zeros_like(order))
-        return index, valid
+        return pack_positions(keep & self.valid)
 
     def gather(self, index: Tensor, valid: Tensor) -> "TokenLayout":
         """The layout of the sequence ``old[:, index]`` with ``~valid`` slots as padding."""
@@ -197,6 +190,20 @@ class TokenLayout:
             patches=self.patches.to(device),
             readout=self.readout.to(device),
         )
+
+
+def pack_positions(mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Positions of the True entries of each row of a (B, S) bool mask, packed to the left.
+
+    Returns ``(index, valid)``, both (B, W) with W the largest row count: ``index`` holds the
+    positions in order (padded slots point at 0), ``valid`` marks the real slots.
+    """
+    counts = mask.sum(dim=1)
+    width = int(counts.max().item()) if counts.numel() else 0
+    # A stable sort puts the True positions first, each in its original order.
+    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :width]
+    valid = torch.arange(width, device=mask.device).unsqueeze(0) < counts.unsqueeze(1)
+    return torch.where(valid, order, torch.zeros_like(order)), valid
 
 
 def gather_tokens(x: Tensor, index: Tensor) -> Tensor:

@@ -13,18 +13,9 @@ import torch
 from torch import Tensor
 
 from team_vla.compress.base import Compressor, SequenceState, Timer
-from team_vla.compress.layout import Role, TokenLayout, gather_tokens
+from team_vla.compress.layout import Role, TokenLayout, gather_tokens, pack_positions
 from team_vla.config import TeamConfig
 from team_vla.ops import context_indices, expand_mask, find_anchors, rank_by_guidance, soft_bipartite_merge
-
-
-def _packed(mask: Tensor) -> tuple[Tensor, Tensor]:
-    """Positions of the True entries of each row of ``mask`` (B, S), packed left + validity."""
-    counts = mask.sum(dim=1)
-    width = int(counts.max().item()) if counts.numel() else 0
-    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :width]
-    valid = torch.arange(width, device=mask.device).unsqueeze(0) < counts.unsqueeze(1)
-    return torch.where(valid, order, torch.zeros_like(order)), valid
 
 
 class TeamCompressor(Compressor):
@@ -99,13 +90,13 @@ class TeamCompressor(Compressor):
                 raise ValueError(
                     f"TEAM stage 1 needs all {v} x {p} visual tokens before layer 0, got {counts.tolist()}"
                 )
-            vis_pos, _ = _packed(visual)  # (B, V*P): visual positions in sequence order
+            vis_pos, _ = pack_positions(visual)  # (B, V*P): visual positions in sequence order
             # Order by (view, patch) so the reshape to (B, V, P) is right whatever the layout.
             flat_id = gather_tokens(layout.views, vis_pos) * p + gather_tokens(layout.patches, vis_pos)
             vis_pos = torch.gather(vis_pos, 1, flat_id.argsort(dim=1))
             b, _, d = state.hidden.shape
             image_emb = gather_tokens(state.hidden, vis_pos).reshape(b, v, p, d)
-            text_pos, text_mask = _packed(layout.mask(*self._text_roles()))
+            text_pos, text_mask = pack_positions(layout.mask(*self._text_roles()))
             if text_pos.shape[1] == 0 and self.config.use_anchors:
                 raise ValueError(
                     f"TEAM anchors need text tokens with role(s) {[r.name for r in self._text_roles()]}; "
@@ -145,9 +136,9 @@ class TeamCompressor(Compressor):
         if not bool((counts > budget).any()):
             return state  # nothing to merge anywhere: the identity
         hidden = state.hidden
-        vis_pos, vis_valid = _packed(visual)  # (B, Nv)
+        vis_pos, vis_valid = pack_positions(visual)  # (B, Nv)
         vis = gather_tokens(hidden, vis_pos)
-        guide_pos, guide_valid = _packed(layout.mask(*self._text_roles(), Role.ACTION))
+        guide_pos, guide_valid = pack_positions(layout.mask(*self._text_roles(), Role.ACTION))
         scores = rank_by_guidance(vis, gather_tokens(hidden, guide_pos), guide_valid)
         scores = scores.masked_fill(~vis_valid, float("-inf"))
         order = torch.argsort(scores, dim=1, descending=True, stable=True)  # ties: lowest index first
