@@ -49,6 +49,11 @@ def test_stage1_properties(inputs, k, tau, scope, seed) -> None:
     grid = anchors.reshape(b, v, p, p)
     f = density(grid, k)
     assert int(f.min()) >= 0 and int(f.max()) <= k * k
+    # the summed-area table equals team-spec's conv2d(M, ones(k, k), padding=k // 2)
+    ref = torch.nn.functional.conv2d(
+        grid.reshape(b * v, 1, p, p).double(), torch.ones(1, 1, k, k, dtype=torch.float64), padding=k // 2
+    )
+    assert torch.equal(f.reshape(b * v, 1, p, p).double(), ref)
     out = expand_mask(grid, k, tau, torch.Generator().manual_seed(seed))
     again = expand_mask(grid, k, tau, torch.Generator().manual_seed(seed))
     assert torch.equal(out, again)  # same seed, same mask

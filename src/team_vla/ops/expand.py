@@ -1,6 +1,6 @@
 """Stage-1 expansion: densify sparse anchors by their local density (team-spec 4-7).
 
-``F = conv2d(M, ones(k, k), padding=k // 2)`` counts anchors in each k x k window.
+``F = conv2d(M, ones(k, k), padding=k // 2)`` (computed exactly as a summed-area table) counts anchors in each k x k window.
 Dense positions (``F > tau``) switch on their whole window; sparse positions
 (``0 < F < tau``) switch on one random window position that is 0 in ``M``. Positions with
 ``F == tau`` do neither. With integer counts, ``tau = 1`` leaves the sparse set empty, so
@@ -26,24 +26,32 @@ def _check_mask(mask: Tensor) -> tuple[int, int, int]:
 
 
 def _window_sum(x: Tensor, kernel_size: int) -> Tensor:
-    """Sum of each k x k window (zero padding) of a (N, 1, p, p) float tensor."""
-    weight = torch.ones(1, 1, kernel_size, kernel_size, dtype=x.dtype, device=x.device)
-    return F.conv2d(x, weight, padding=kernel_size // 2)
+    """Exact integer sum of each k x k window (zero padding) of a (N, p, p) integer tensor.
+
+    A summed-area table: four lookups per cell, exact in integers, and free of the
+    per-call set-up cost that a tiny ``conv2d`` pays in oneDNN/cuDNN (it dominated stage 1).
+    """
+    r = kernel_size // 2
+    n, p, _ = x.shape
+    table = torch.zeros(n, p + 2 * r + 1, p + 2 * r + 1, dtype=torch.int32, device=x.device)
+    table[:, r + 1 : r + 1 + p, r + 1 : r + 1 + p] = x.to(torch.int32)
+    table = table.cumsum(1).cumsum(2)
+    k = kernel_size
+    return table[:, k:, k:] - table[:, :-k, k:] - table[:, k:, :-k] + table[:, :-k, :-k]
 
 
 def density(mask: Tensor, kernel_size: int) -> Tensor:
     """Anchor counts in each k x k window: (B, V, p, p) int64 in [0, k*k]."""
     b, v, p = _check_mask(mask)
     k = check_kernel_size(kernel_size)
-    counts = _window_sum(mask.reshape(b * v, 1, p, p).to(torch.float32), k)
-    return counts.round().to(torch.int64).reshape(b, v, p, p)
+    return _window_sum(mask.reshape(b * v, p, p), k).to(torch.int64).reshape(b, v, p, p)
 
 
 def dilate(mask: Tensor, kernel_size: int) -> Tensor:
     """Boolean k x k dilation (clipped at the border) of a (B, V, p, p) mask."""
     b, v, p = _check_mask(mask)
     k = check_kernel_size(kernel_size)
-    return (_window_sum(mask.reshape(b * v, 1, p, p).to(torch.float32), k) > 0.5).reshape(b, v, p, p)
+    return (_window_sum(mask.reshape(b * v, p, p), k) > 0).reshape(b, v, p, p)
 
 
 def _sparse_flips(mask: Tensor, sparse: Tensor, kernel_size: int, generator: torch.Generator | None) -> Tensor:
