@@ -10,12 +10,12 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from team_vla.ops._checks import check_bool, check_finite, check_float, check_tensor
 
 RMS_EPS = 1e-6
+_EPS = 1e-12  # as F.normalize: a zero vector has cosine 0, not NaN
 
 
 def _rms(x: Tensor) -> Tensor:
@@ -59,7 +59,10 @@ def rank_by_guidance(visual: Tensor, guide: Tensor, guide_mask: Tensor | None = 
     _check_mask("guide_mask", guide_mask, tuple(guide.shape[:2]))
     if guide.shape[1] == 0 or (guide_mask is not None and not bool(guide_mask.any(dim=1).all())):
         raise ValueError("guide is empty for at least one sample: every sample needs >= 1 guide token (G >= 1)")
-    sim = torch.einsum("bnd,bgd->bng", F.normalize(visual.float(), dim=-1), F.normalize(guide.float(), dim=-1))
+    vis, gd = visual.float(), guide.float()
+    dots = torch.matmul(vis, gd.transpose(1, 2))  # (B, N, G); then divide by the norms
+    norms = torch.linalg.vector_norm(vis, dim=-1).clamp_min(_EPS).unsqueeze(-1)
+    sim = dots / norms / torch.linalg.vector_norm(gd, dim=-1).clamp_min(_EPS).unsqueeze(1)
     _check_result(sim, ("visual", visual), ("guide", guide))
     if guide_mask is not None:
         sim = sim.masked_fill(~guide_mask.unsqueeze(1), float("-inf"))
@@ -69,7 +72,7 @@ def rank_by_guidance(visual: Tensor, guide: Tensor, guide_mask: Tensor | None = 
 def merge_weights(sources: Tensor, targets: Tensor) -> Tensor:
     """(B, Nt, Ns) float32 ``softmax(rms(T) @ rms(S).T / sqrt(d), dim=-1)``."""
     d = sources.shape[-1]
-    sim = torch.einsum("btd,bsd->bts", _rms(targets), _rms(sources)) / math.sqrt(d)
+    sim = torch.matmul(_rms(targets), _rms(sources).transpose(1, 2)) / math.sqrt(d)
     return sim.softmax(dim=-1)
 
 
@@ -91,7 +94,7 @@ def soft_bipartite_merge(sources: Tensor, targets: Tensor, target_mask: Tensor |
     _check_result(weights, ("sources", sources), ("targets", targets))
     if target_mask is not None:
         weights = weights * target_mask.unsqueeze(-1).to(weights.dtype)
-    absorbed = torch.einsum("bts,btd->bsd", weights, targets.float())
+    absorbed = torch.matmul(weights.transpose(1, 2), targets.float())  # (B, Ns, D)
     mass = weights.sum(dim=1)  # (B, Ns)
     merged = (sources.float() + absorbed) / (1.0 + mass).unsqueeze(-1)
     return merged.to(sources.dtype)
