@@ -1,0 +1,289 @@
+"""The ``team-vla`` command line: ``eval`` (LIBERO rollouts) and ``report`` (their results).
+
+Bad input gets one line on stderr (``team-vla: error: ...``) and exit status 2, never a
+traceback (set ``TEAM_VLA_DEBUG=1`` to see one); an interrupted eval (Ctrl-C, SIGTERM)
+exits 130 and resumes when the same command is rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from team_vla.eval.protocol import DEFAULT_SEED, NUM_INIT_STATES, SUITES
+
+PROG = "team-vla"
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+DEFAULT_DB = "team-vla-results.sqlite"
+PRESETS = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+# ---------------------------------------------------------------------- argument parsing
+def parse_tasks(text: str, num_tasks: int) -> tuple[int, ...]:
+    """``"all"``, ``"0,3"`` or ``"2-5"`` (mixable: ``"0,4-6"``) -> sorted unique task ids."""
+    text = text.strip()
+    if text == "all":
+        return tuple(range(num_tasks))
+    ids: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if not m:
+            raise CliError(f"--tasks {text!r}: expected 'all' or ids like '0,3' or '2-5', got {part!r}")
+        lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
+        if lo > hi:
+            raise CliError(f"--tasks {text!r}: range {part!r} runs backwards")
+        ids.update(range(lo, hi + 1))
+    bad = sorted(i for i in ids if not 0 <= i < num_tasks)
+    if bad:
+        raise CliError(f"--tasks: task id {bad[0]} is out of range; expected 0..{num_tasks - 1}")
+    return tuple(sorted(ids))
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"i/n"`` with 0 <= i < n -> (i, n)."""
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
+    if not m:
+        raise CliError(f"--shard {text!r}: expected i/n with 0 <= i < n, e.g. 0/4")
+    i, n = int(m.group(1)), int(m.group(2))
+    if n < 1 or not 0 <= i < n:
+        raise CliError(f"--shard {text!r}: expected i/n with n >= 1 and 0 <= i < n (0-based), got i={i}, n={n}")
+    return i, n
+
+
+def _int_in(name: str, value: int, low: int, high: int | None = None) -> int:
+    if value < low or (high is not None and value > high):
+        allowed = f"{low}..{high}" if high is not None else f">= {low}"
+        raise CliError(f"{name} {value}: expected {allowed}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="TEAM (Token Expand-And-Merge) for Vision-Language-Action policies"
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    ev = sub.add_parser(
+        "eval",
+        help="run LIBERO episodes under the OpenVLA-OFT protocol and store results per episode",
+        description="Run LIBERO episodes under the official OpenVLA-OFT protocol. Results go to an SQLite "
+        "file as each episode finishes; rerunning the same command resumes.",
+    )
+    ev.add_argument("--suite", required=True, help=f"one of {', '.join(SUITES)}")
+    model = ev.add_mutually_exclusive_group(required=True)
+    model.add_argument("--checkpoint", metavar="DIR", help="folder of an OpenVLA-OFT LIBERO checkpoint (read-only)")
+    model.add_argument("--random-model", metavar="NAME", help="random weights, no files needed: 'tiny'")
+    ev.add_argument("--method", default="team", help="'team' (default) or 'none' (no compression)")
+    ev.add_argument("--preset", default=None, help="TEAM preset (default: the suite's own); --method team only")
+    ev.add_argument("--tasks", default="all", help="task ids: 'all' (default), '0,3', '2-5'")
+    ev.add_argument("--trials", type=int, default=NUM_INIT_STATES, help=f"trials per task, 1..{NUM_INIT_STATES}")
+    ev.add_argument("--shard", default="0/1", help="run shard i of n (0-based), e.g. 1/4 (default 0/1)")
+    ev.add_argument("--db", default=DEFAULT_DB, help=f"SQLite results file (default {DEFAULT_DB})")
+    ev.add_argument("--video-dir", default=None, help="write an MP4 of the agent view per failed episode here")
+    ev.add_argument("--video-all", action="store_true", help="with --video-dir: keep successful episodes too")
+    ev.add_argument("--max-steps", type=int, default=None, help="cap on policy steps per episode (smoke runs)")
+    ev.add_argument("--seed", type=int, default=DEFAULT_SEED, help=f"base seed (default {DEFAULT_SEED})")
+    ev.add_argument("--device", default="cpu", help="torch device, e.g. cpu (default), cuda, cuda:1")
+    ev.add_argument("--dtype", default=None, help="bfloat16 (checkpoint default), float32 (random default), float16")
+    ev.add_argument("--unnorm-key", default=None, help="action statistics key (default: <suite>_no_noops)")
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ev.set_defaults(func=cmd_eval)
+
+    rep = sub.add_parser("report", help="success rate, latency and kept tokens per task and suite")
+    rep.add_argument("--db", default=DEFAULT_DB, help=f"SQLite results file (default {DEFAULT_DB})")
+    rep.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    rep.set_defaults(func=cmd_report)
+
+    # ------------------------------------------------------------------ more subcommands
+    # The lead registers further subcommands (``demo``, ``bench``, ...) here, each as
+    #   p = sub.add_parser("name", help=...); p.add_argument(...); p.set_defaults(func=cmd_name)
+    # where ``cmd_name(args) -> int`` raises CliError for bad input.
+    from team_vla import quickstart
+
+    quickstart.register(sub)
+    for register in EXTRA_SUBCOMMANDS:
+        register(sub)
+    return parser
+
+
+#: callables ``register(subparsers)`` adding more subcommands (see build_parser)
+EXTRA_SUBCOMMANDS: list[Callable[[Any], None]] = []
+
+
+# ---------------------------------------------------------------------- eval
+def _check_device(device: str) -> None:
+    if not re.fullmatch(r"cpu|cuda(:\d+)?|mps", device):
+        raise CliError(f"--device {device!r}: expected cpu, cuda, cuda:N or mps")
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise CliError(f"--device {device}: CUDA is not available on this machine")
+        index = int(device.split(":")[1]) if ":" in device else 0
+        if index >= torch.cuda.device_count():
+            raise CliError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) (0-based)")
+
+
+def validate_eval_args(args: argparse.Namespace) -> Any:
+    """Check everything cheap before LIBERO or a model is loaded; returns the EvalPlan."""
+    from team_vla.eval.runner import EvalPlan
+
+    if args.suite not in SUITES:
+        raise CliError(f"--suite {args.suite!r}: unknown suite; expected one of {', '.join(SUITES)}")
+    spec = SUITES[args.suite]
+    tasks = parse_tasks(args.tasks, spec.num_tasks)
+    trials = _int_in("--trials", args.trials, 1, NUM_INIT_STATES)
+    shard_index, shard_count = parse_shard(args.shard)
+    if args.max_steps is not None:
+        _int_in("--max-steps", args.max_steps, 1, spec.max_steps)
+    _int_in("--seed", args.seed, 0, 2**31 - 1)
+    if args.method not in ("team", "none"):
+        raise CliError(f"--method {args.method!r}: expected 'team' or 'none'")
+    if args.preset is not None:
+        if args.method != "team":
+            raise CliError("--preset only applies to --method team")
+        if args.preset not in PRESETS:
+            raise CliError(f"--preset {args.preset!r}: expected one of {', '.join(PRESETS)}")
+    if args.checkpoint is not None:
+        folder = Path(args.checkpoint).expanduser()
+        if not folder.exists():
+            raise CliError(f"--checkpoint {folder}: folder not found")
+        if not folder.is_dir():
+            raise CliError(f"--checkpoint {folder}: not a folder (expected the checkpoint directory)")
+    if args.random_model is not None:
+        from team_vla.eval.policy import RANDOM_MODELS
+
+        if args.random_model not in RANDOM_MODELS:
+            raise CliError(f"--random-model {args.random_model!r}: expected one of {', '.join(RANDOM_MODELS)}")
+    if args.video_all and args.video_dir is None:
+        raise CliError("--video-all needs --video-dir")
+    if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
+        raise CliError(f"--dtype {args.dtype!r}: expected bfloat16, float32 or float16")
+    _check_device(args.device)
+    return EvalPlan(
+        suite=args.suite,
+        tasks=tasks,
+        trials=trials,
+        shard_index=shard_index,
+        shard_count=shard_count,
+        max_steps=args.max_steps,
+        seed=args.seed,
+    )
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    import team_vla
+    from team_vla.eval.interrupts import deferred_interrupts
+    from team_vla.eval.libero_env import list_tasks
+    from team_vla.eval.policy import build_policy
+    from team_vla.eval.runner import run_eval
+    from team_vla.eval.store import ResultStore
+
+    plan = validate_eval_args(args)
+    video_dir = None
+    if args.video_dir is not None:
+        from team_vla.eval.video import check_video_dir, check_video_support
+
+        check_video_support()
+        video_dir = check_video_dir(args.video_dir)
+    store = ResultStore(args.db)
+    try:
+        tasks = list_tasks(plan.suite)  # LIBERO problems surface before a model is loaded
+        policy = build_policy(
+            suite=plan.suite,
+            checkpoint=args.checkpoint,
+            random_model=args.random_model,
+            method=args.method,
+            preset=args.preset,
+            device=args.device,
+            dtype=args.dtype,
+            unnorm_key=args.unnorm_key,
+        )
+        with deferred_interrupts():  # Ctrl-C / SIGTERM stop at the next safe point
+            outcome = run_eval(
+                plan,
+                policy,
+                store,
+                version=team_vla.__version__,
+                video_dir=video_dir,
+                video_all=args.video_all,
+                progress=not args.no_progress,
+                tasks=tasks,
+                log=_log,
+            )
+    finally:
+        store.close()
+    rate = 100 * outcome.successes / outcome.total if outcome.total else 0.0
+    print(
+        f"{plan.suite}: {outcome.successes}/{outcome.total} successful ({rate:.1f}%); ran {outcome.ran}, "
+        f"{outcome.skipped} already done; run {outcome.run_key} in {args.db} "
+        f"(see: {PROG} report --db {args.db})"
+    )
+    return 0
+
+
+# ---------------------------------------------------------------------- report
+def cmd_report(args: argparse.Namespace) -> int:
+    from team_vla.eval.report import format_report, summarize
+    from team_vla.eval.store import ResultStore
+
+    path = Path(args.db).expanduser()
+    if not path.is_file():
+        raise CliError(f"--db {path}: results database not found")
+    store = ResultStore(path, readonly=True)
+    try:
+        summary = summarize(store)
+    finally:
+        store.close()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_report(summary), end="")
+    return 0
+
+
+# ---------------------------------------------------------------------- entry point
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from team_vla.eval.libero_env import LiberoUnavailable
+
+    return (CliError, ValueError, FileNotFoundError, LiberoUnavailable)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit status (``sys.exit(main())``)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print(
+            f"{PROG}: interrupted; finished episodes are stored, rerun the same command to resume",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
+    except _user_errors() as err:
+        if os.environ.get("TEAM_VLA_DEBUG"):
+            raise
+        msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        print(f"{PROG}: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,216 @@
+"""The policy a rollout queries: a thin, timed adapter around ``OpenVLAOFT.predict_action``.
+
+A rollout only needs ``reset()`` at an episode start and ``query(inputs, instruction)``
+returning an action chunk with its wall time and kept-token counts, so any model (or a
+test double) that offers that can be evaluated. :func:`build_policy` makes the real one
+from a checkpoint folder or a random-weight preset, with a compression method attached.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from team_vla.eval.protocol import PolicyInput, check_chunk
+
+#: the backbone depth the paper's presets were tuned for (Llama-2-7B)
+PRESET_DEPTH = 32
+RANDOM_MODELS = ("tiny",)
+
+
+@dataclass(frozen=True)
+class QueryResult:
+    """One policy query: the raw action chunk and what it cost."""
+
+    actions: np.ndarray  # (K, 7) un-normalised, gripper in [0, 1] (before the transform)
+    latency_ms: float  # wall time of the whole query (pre-processing + forward + un-norm)
+    kept_stage1: float | None = None  # visual tokens entering layer 0 (all views)
+    kept_stage2: float | None = None  # visual tokens after the mid-backbone merge
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class Policy(Protocol):
+    """What :func:`team_vla.eval.rollout.run_episode` needs from a policy."""
+
+    def reset(self) -> None: ...
+
+    def query(self, inputs: PolicyInput, instruction: str) -> QueryResult: ...
+
+
+@dataclass(frozen=True)
+class PolicyInfo:
+    """How a policy identifies itself in the results (and in the run key)."""
+
+    model_id: str  # e.g. "random:tiny:seed=0" or "<folder name>@<fingerprint>"
+    method: str  # "team" or "none"
+    preset: str | None  # TEAM preset the config came from (a label; the config is the truth)
+    config: dict[str, Any]  # the method's full config (``dataclasses.asdict``), {} for none
+    device: str
+    dtype: str
+
+    @property
+    def config_json(self) -> str:
+        return json.dumps(self.config, sort_keys=True)
+
+
+def kept_tokens(stats: Any) -> tuple[float | None, float | None]:
+    """(after stage 1, after stage 2) visual tokens of sample 0 from a ``CompressionStats``.
+
+    A method that leaves a stage untouched reports nothing for it: stage 1 then falls back
+    to the model's visual input count and stage 2 to stage 1.
+    """
+    if stats is None:
+        return None, None
+    s1: float | None = None
+    after1 = getattr(stats, "visual_after_stage1", None) or []
+    visual_in = getattr(stats, "visual_in", None) or []
+    if after1:
+        s1 = float(sum(after1[0]))
+    elif visual_in:
+        s1 = float(visual_in[0])
+    after2 = getattr(stats, "visual_after_stage2", None) or []
+    s2 = float(after2[0]) if after2 else s1
+    return s1, s2
+
+
+class OFTPolicy:
+    """An ``OpenVLAOFT``-like model behind the :class:`Policy` interface."""
+
+    def __init__(self, model: Any, unnorm_key: str, info: PolicyInfo) -> None:
+        self.model = model
+        self.unnorm_key = unnorm_key
+        self.info = info
+
+    def reset(self) -> None:
+        compressor = getattr(self.model, "compressor", None)
+        if compressor is not None:
+            compressor.reset()
+
+    def query(self, inputs: PolicyInput, instruction: str) -> QueryResult:
+        t0 = time.perf_counter()
+        actions = self.model.predict_action(
+            images=inputs.images, instruction=instruction, proprio=inputs.proprio, unnorm_key=self.unnorm_key
+        )
+        # predict_action returns numpy, so the device has finished by now (no sync needed)
+        latency = (time.perf_counter() - t0) * 1e3
+        stats = getattr(self.model, "last_stats", None)
+        s1, s2 = kept_tokens(stats)
+        timings = dict(getattr(stats, "timings_ms", {}) or {})
+        return QueryResult(check_chunk(actions), latency, s1, s2, timings)
+
+
+# ---------------------------------------------------------------------- construction
+def checkpoint_fingerprint(folder: Path) -> str:
+    """``<folder name>@<12 hex>``: hashes config/statistics bytes and every file's name + size.
+
+    Cheap (no weight bytes read) and stable when the folder is moved, so a resumed run on
+    another machine finds its results; a different checkpoint gets a different id.
+    """
+    h = hashlib.sha256()
+    for name in ("config.json", "dataset_statistics.json"):
+        p = folder / name
+        if p.is_file():
+            h.update(name.encode() + b"\0" + p.read_bytes() + b"\0")
+    for p in sorted(folder.iterdir()):
+        if p.is_file():
+            h.update(f"{p.name}:{p.stat().st_size}\n".encode())
+    return f"{folder.resolve().name}@{h.hexdigest()[:12]}"
+
+
+def fit_to_depth(config: Any, depth: int) -> Any:
+    """A TEAM preset moved to the same relative depth on a backbone of ``depth`` layers.
+
+    The presets merge before layer 16 of 32; a 2-layer random test model merges before
+    layer 1. Configs whose merge layer fits are returned unchanged.
+    """
+    layer = getattr(config, "merge_layer", None)
+    if layer is None or depth == PRESET_DEPTH or layer < depth:
+        return config
+    scaled = min(depth - 1, max(0, round(layer * depth / PRESET_DEPTH)))
+    return dataclasses.replace(config, merge_layer=scaled)
+
+
+def _torch_dtype(name: str) -> Any:
+    import torch
+
+    table = {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}
+    if name not in table:
+        raise ValueError(f"dtype must be one of {', '.join(table)}, got {name!r}")
+    return table[name]
+
+
+def build_policy(
+    *,
+    suite: str,
+    checkpoint: str | Path | None = None,
+    random_model: str | None = None,
+    method: str = "team",
+    preset: str | None = None,
+    device: str = "cpu",
+    dtype: str | None = None,
+    model_seed: int = 0,
+    unnorm_key: str | None = None,
+) -> OFTPolicy:
+    """Load (or build) the model, attach the method, and wrap it as a policy.
+
+    Exactly one of ``checkpoint`` (a folder of the official release) and ``random_model``
+    (``"tiny"``: random weights, nothing to download) must be given. ``dtype`` defaults to
+    bfloat16 for checkpoints (as the official eval) and float32 for random models.
+    ``unnorm_key`` (default ``<suite>_no_noops``) picks the checkpoint's action statistics;
+    a key the checkpoint lacks fails here, before any episode runs.
+    """
+    import team_vla
+    from team_vla.eval.protocol import get_suite
+    from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
+
+    spec = get_suite(suite)
+    if (checkpoint is None) == (random_model is None):
+        raise ValueError("give exactly one of checkpoint (a folder) and random_model ('tiny')")
+    if method not in ("team", "none"):
+        raise ValueError(f"method must be 'team' or 'none', got {method!r}")
+    if checkpoint is not None:
+        folder = Path(checkpoint).expanduser()
+        if not folder.is_dir():
+            raise FileNotFoundError(f"checkpoint folder not found: {folder}")
+        dtype = dtype or "bfloat16"
+        model = OpenVLAOFT.from_pretrained(folder, dtype=_torch_dtype(dtype), device=device)
+        model_id = checkpoint_fingerprint(folder)
+    else:
+        if random_model not in RANDOM_MODELS:
+            raise ValueError(f"random model must be one of {', '.join(RANDOM_MODELS)}, got {random_model!r}")
+        dtype = dtype or "float32"
+        model = OpenVLAOFT.random(OFTConfig.tiny(), seed=model_seed, dtype=_torch_dtype(dtype), device=device)
+        model_id = f"random:{random_model}:seed={model_seed}"
+    if method == "team":
+        preset = preset or suite
+        config = fit_to_depth(team_vla.TeamConfig.preset(preset), _depth(model))
+        team_vla.compress(model, config)
+        config_dict = dataclasses.asdict(config)
+    else:
+        if preset is not None:
+            raise ValueError("--preset only applies to --method team")
+        team_vla.compress(model, None)
+        config_dict = {}
+    if isinstance(getattr(type(model), "processor", None), property):
+        model.processor  # noqa: B018 - FileNotFoundError now (e.g. no tokenizer), not at the first query
+    key = unnorm_key or spec.unnorm_key
+    if hasattr(model, "resolve_unnorm_key"):
+        model.resolve_unnorm_key(key)  # ValueError naming the available keys
+    if key != spec.unnorm_key:
+        model_id += f"[unnorm={key}]"  # other statistics, other actions: another run
+    info = PolicyInfo(model_id, method, preset, config_dict, str(device), dtype)
+    return OFTPolicy(model, key, info)
+
+
+def _depth(model: Any) -> int:
+    depth = getattr(model, "num_backbone_layers", None)
+    if isinstance(depth, int):
+        return depth
+    return int(model.config.text.num_hidden_layers)

@@ -1,0 +1,189 @@
+"""``team-vla report``: success rates, latency and kept tokens per task and per suite.
+
+Only ``finished`` episodes count. Latency percentiles of a task or a suite are computed
+over all its queries (not averaged from per-episode percentiles); kept tokens are the mean
+over queries too.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from team_vla.eval.store import ResultStore, latency_stats
+
+
+@dataclass
+class Aggregate:
+    """Counts and per-query statistics of a set of episodes."""
+
+    episodes: int = 0
+    successes: int = 0
+    steps_mean: float | None = None
+    latency_ms: dict[str, float | int | None] = field(default_factory=dict)
+    kept_stage1: float | None = None
+    kept_stage2: float | None = None
+
+    @property
+    def success_rate(self) -> float | None:
+        return self.successes / self.episodes if self.episodes else None
+
+
+def _aggregate(rows: list[Any]) -> Aggregate:
+    lat: list[float] = []
+    s1_sum = s2_sum = 0.0
+    s1_n = s2_n = 0
+    steps: list[int] = []
+    for r in rows:
+        q = json.loads(r["latencies_ms"] or "[]")
+        lat.extend(q)
+        steps.append(int(r["steps"]))
+        n = int(r["num_queries"] or 0)
+        if r["kept_stage1_mean"] is not None and n:
+            s1_sum += float(r["kept_stage1_mean"]) * n
+            s1_n += n
+        if r["kept_stage2_mean"] is not None and n:
+            s2_sum += float(r["kept_stage2_mean"]) * n
+            s2_n += n
+    return Aggregate(
+        episodes=len(rows),
+        successes=sum(int(r["success"]) for r in rows),
+        steps_mean=sum(steps) / len(steps) if steps else None,
+        latency_ms=latency_stats(lat),
+        kept_stage1=s1_sum / s1_n if s1_n else None,
+        kept_stage2=s2_sum / s2_n if s2_n else None,
+    )
+
+
+def summarize(store: ResultStore) -> dict[str, Any]:
+    """A JSON-ready summary: one entry per run, with per-task and whole-suite aggregates."""
+    out: list[dict[str, Any]] = []
+    for run in store.runs():
+        finished = store.episodes(run["run_key"], status="finished")
+        unfinished = store.episodes(run["run_key"], status="started")
+        tasks: dict[int, list[Any]] = {}
+        for r in finished:
+            tasks.setdefault(int(r["task_id"]), []).append(r)
+        task_entries = []
+        for task_id in sorted(tasks):
+            agg = _aggregate(tasks[task_id])
+            task_entries.append(
+                {"task_id": task_id, "task_name": tasks[task_id][0]["task_name"], **_agg_dict(agg)}
+            )
+        out.append(
+            {
+                "run_key": run["run_key"],
+                "suite": run["suite"],
+                "method": run["method"],
+                "preset": run["preset"],
+                "config": json.loads(run["config_json"]),
+                "model_id": run["model_id"],
+                "max_steps": run["max_steps"],
+                "seed": run["seed"],
+                "team_vla_version": run["team_vla_version"],
+                "unfinished_episodes": len(unfinished),
+                "suite_total": _agg_dict(_aggregate(finished)),
+                "tasks": task_entries,
+            }
+        )
+    return {"database": str(store.path), "runs": out}
+
+
+def _agg_dict(agg: Aggregate) -> dict[str, Any]:
+    d = asdict(agg)
+    d["success_rate"] = agg.success_rate
+    return d
+
+
+# ---------------------------------------------------------------------- text table
+def _fmt(x: float | int | None, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def _method_label(run: dict[str, Any]) -> str:
+    if run["method"] == "team":
+        return f"team ({run['preset']})" if run["preset"] else "team"
+    return run["method"]
+
+
+_COMPARISON_HEADER = (
+    "suite", "method", "model", "max_steps", "episodes", "SR %", "lat mean ms", "p50", "p90", "tok s1", "tok s2",
+)
+_HEADER = ("task", "name", "episodes", "success", "SR %", "lat mean", "p50", "p90 ms", "tok s1", "tok s2")
+
+
+def _row(label: str, name: str, agg: dict[str, Any]) -> tuple[str, ...]:
+    lat = agg["latency_ms"]
+    sr = agg["success_rate"]
+    return (
+        label,
+        name,
+        str(agg["episodes"]),
+        str(agg["successes"]),
+        _fmt(None if sr is None else 100 * sr, ".1f"),
+        _fmt(lat.get("mean"), ".1f"),
+        _fmt(lat.get("p50"), ".1f"),
+        _fmt(lat.get("p90"), ".1f"),
+        _fmt(agg["kept_stage1"], ".1f"),
+        _fmt(agg["kept_stage2"], ".1f"),
+    )
+
+
+def _table(rows: list[tuple[str, ...]], right: set[int]) -> list[str]:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = []
+    for n, r in enumerate(rows):
+        cells = [c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))]
+        lines.append("  ".join(cells).rstrip())
+        if n == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    return lines
+
+
+def format_report(summary: dict[str, Any], name_width: int = 48) -> str:
+    """Human-readable tables: one per run, then a one-line-per-run comparison."""
+    if not summary["runs"]:
+        return f"no runs in {summary['database']}"
+    lines: list[str] = []
+    right = set(range(2, len(_HEADER)))
+    for run in summary["runs"]:
+        lines.append(
+            f"run {run['run_key']}  {run['suite']}  method={_method_label(run)}  model={run['model_id']}  "
+            f"max_steps={run['max_steps']}  seed={run['seed']}"
+        )
+        rows = [_HEADER]
+        for t in run["tasks"]:
+            name = t["task_name"]
+            if len(name) > name_width:
+                name = name[: name_width - 3] + "..."
+            rows.append(_row(str(t["task_id"]), name, t))
+        rows.append(_row("all", run["suite"], run["suite_total"]))
+        lines.extend(_table(rows, right))
+        if run["unfinished_episodes"]:
+            lines.append(f"({run['unfinished_episodes']} episode(s) started but not finished: rerun to complete)")
+        lines.append("")
+    if len(summary["runs"]) > 1:
+        lines.append("comparison")
+        rows = [_COMPARISON_HEADER]
+        for run in summary["runs"]:
+            agg = run["suite_total"]
+            sr = agg["success_rate"]
+            lat = agg["latency_ms"]
+            rows.append(
+                (
+                    run["suite"],
+                    _method_label(run),
+                    run["model_id"],
+                    str(run["max_steps"]),
+                    str(agg["episodes"]),
+                    _fmt(None if sr is None else 100 * sr, ".1f"),
+                    _fmt(lat.get("mean"), ".1f"),
+                    _fmt(lat.get("p50"), ".1f"),
+                    _fmt(lat.get("p90"), ".1f"),
+                    _fmt(agg["kept_stage1"], ".1f"),
+                    _fmt(agg["kept_stage2"], ".1f"),
+                )
+            )
+        lines.extend(_table(rows, set(range(3, 11))))
+    return "\n".join(lines).rstrip() + "\n"

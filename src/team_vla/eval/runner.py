@@ -1,0 +1,167 @@
+"""An evaluation run: which episodes, in which shard, resumed from the results file.
+
+Episodes are the pairs (task, trial) in task-major order; shard ``i/n`` takes every n-th
+pair starting at i, so shards are disjoint, cover everything, and balance long and short
+tasks. One env is built per task (as the official eval does) and reused for its trials.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from team_vla.eval.interrupts import checkpoint
+from team_vla.eval.libero_env import TaskInfo, close_env, list_tasks, load_init_states, make_env
+from team_vla.eval.protocol import episode_seed, get_suite
+from team_vla.eval.rollout import run_episode
+from team_vla.eval.store import EpisodeKey, ResultStore, RunSpec
+
+
+@dataclass(frozen=True)
+class EvalPlan:
+    """What to run (validated by the CLI before anything heavy is loaded)."""
+
+    suite: str
+    tasks: tuple[int, ...]
+    trials: int
+    shard_index: int = 0
+    shard_count: int = 1
+    max_steps: int | None = None  # None: the suite's official cap
+    seed: int = 7
+
+    @property
+    def step_cap(self) -> int:
+        return self.max_steps if self.max_steps is not None else get_suite(self.suite).max_steps
+
+    def episodes(self) -> list[EpisodeKey]:
+        """This shard's episodes, task-major."""
+        every = [EpisodeKey(t, k) for t in self.tasks for k in range(self.trials)]
+        return [e for i, e in enumerate(every) if i % self.shard_count == self.shard_index]
+
+
+@dataclass
+class EvalOutcome:
+    run_key: str
+    total: int  # episodes in this shard
+    skipped: int  # already finished before this invocation
+    ran: int
+    successes: int  # over all finished episodes of this shard
+
+
+def run_spec_for(plan: EvalPlan, info: Any) -> RunSpec:
+    return RunSpec(
+        suite=plan.suite,
+        method=info.method,
+        config=info.config,
+        model_id=info.model_id,
+        max_steps=plan.step_cap,
+        seed=plan.seed,
+        preset=info.preset,
+    )
+
+
+def _progress(total: int, initial: int, enabled: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total, initial=initial, unit="ep", desc="episodes", disable=not enabled, file=sys.stderr,
+        dynamic_ncols=True, mininterval=0.5,
+    )
+
+
+def run_eval(
+    plan: EvalPlan,
+    policy: Any,
+    store: ResultStore,
+    *,
+    version: str,
+    video_dir: Path | None = None,
+    video_all: bool = False,
+    progress: bool = True,
+    env_factory: Callable[[TaskInfo], Any] = make_env,
+    tasks: Sequence[TaskInfo] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> EvalOutcome:
+    """Run the plan's unfinished episodes with ``policy`` and store each as it ends."""
+    info = policy.info
+    run = run_spec_for(plan, info)
+    store.ensure_run(run, version)
+    wanted = plan.episodes()
+    done = store.finished(run.key)
+    todo = [e for e in wanted if e not in done]
+    wanted_set = set(wanted)
+    prior = {
+        EpisodeKey(r["task_id"], r["trial"]): bool(r["success"])
+        for r in store.episodes(run.key, status="finished")
+        if EpisodeKey(r["task_id"], r["trial"]) in wanted_set
+    }
+    successes = sum(prior.values())
+    finished_count = len(prior)
+    if log is not None:
+        log(
+            f"run {run.key}: {plan.suite}, method {info.method}, model {info.model_id}, max_steps {run.max_steps}; "
+            f"{len(wanted)} episode(s) in this shard, {len(wanted) - len(todo)} already finished"
+        )
+    task_list = list(tasks) if tasks is not None else list_tasks(plan.suite)
+    bar = _progress(len(wanted), len(wanted) - len(todo), progress)
+
+    def show() -> None:
+        if finished_count:
+            bar.set_postfix_str(f"success {successes}/{finished_count} = {100 * successes / finished_count:.1f}%")
+
+    show()
+    ran = 0
+    try:
+        by_task: dict[int, list[EpisodeKey]] = {}
+        for e in todo:
+            by_task.setdefault(e.task_id, []).append(e)
+        for task_id, episodes in by_task.items():
+            task = task_list[task_id]
+            init_states = load_init_states(task)
+            env = None
+            try:
+                for e in episodes:
+                    seed = episode_seed(plan.seed, plan.suite, e.task_id, e.trial)
+                    if not store.mark_started(
+                        run, task_id=e.task_id, task_name=task.name, instruction=task.language, trial=e.trial,
+                        seed=seed, version=version, device=info.device, dtype=info.dtype,
+                    ):
+                        continue  # another process finished it meanwhile
+                    if env is None:
+                        env = env_factory(task)
+                        checkpoint()
+                    video = None
+                    if video_dir is not None:
+                        from team_vla.eval.video import EpisodeVideo
+
+                        video = EpisodeVideo(video_dir, plan.suite, e.task_id, e.trial, task.name, run.key)
+                    try:
+                        result = run_episode(
+                            env, policy, task.language, init_states[e.trial], seed=seed,
+                            max_steps=run.max_steps, on_frame=video,
+                        )
+                    except BaseException:
+                        if video is not None:
+                            video.abort()
+                        raise
+                    video_path = video.finish(result.success, keep=video_all or not result.success) if video else None
+                    if store.mark_finished(
+                        run.key, task_id=e.task_id, trial=e.trial, success=result.success, steps=result.steps,
+                        latencies_ms=result.latencies_ms, kept_stage1=result.kept_stage1,
+                        kept_stage2=result.kept_stage2, timings_ms=result.timings_ms, wall_s=result.wall_s,
+                        video_path=video_path,
+                    ):
+                        ran += 1
+                        finished_count += 1
+                        successes += int(result.success)
+                    bar.update(1)
+                    show()
+                    checkpoint()  # between episodes: nothing is lost
+            finally:
+                if env is not None:
+                    close_env(env)
+    finally:
+        bar.close()
+    return EvalOutcome(run.key, len(wanted), len(wanted) - len(todo), ran, successes)

@@ -1,0 +1,358 @@
+"""Per-episode results in SQLite, written as episodes finish, so that a rerun resumes.
+
+A *run* is identified by a key over everything that changes what an episode means: the
+suite, the method and its full config, the model id, the step cap and the base seed. Each
+episode row is keyed (run, task, trial). It is inserted as ``started`` before the episode
+runs and turned ``finished`` in one transaction when it ends; only ``finished`` rows count.
+A crash, Ctrl-C or SIGKILL leaves at most a ``started`` row, which the next run reruns;
+the primary key makes an episode impossible to count twice. WAL journaling and a busy
+timeout let shards of one run write the same file concurrently.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import socket
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS runs (
+    run_key TEXT PRIMARY KEY,
+    suite TEXT NOT NULL,
+    method TEXT NOT NULL,
+    preset TEXT,
+    config_json TEXT NOT NULL,
+    model_id TEXT NOT NULL,
+    max_steps INTEGER NOT NULL,
+    seed INTEGER NOT NULL,
+    team_vla_version TEXT NOT NULL,
+    created_at TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS episodes (
+    run_key TEXT NOT NULL REFERENCES runs(run_key),
+    suite TEXT NOT NULL,
+    task_id INTEGER NOT NULL,
+    task_name TEXT NOT NULL,
+    instruction TEXT NOT NULL,
+    trial INTEGER NOT NULL,
+    seed INTEGER NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('started', 'finished')),
+    attempts INTEGER NOT NULL DEFAULT 1,
+    success INTEGER,
+    steps INTEGER,
+    max_steps INTEGER NOT NULL,
+    num_queries INTEGER,
+    latency_mean_ms REAL,
+    latency_p50_ms REAL,
+    latency_p90_ms REAL,
+    latencies_ms TEXT,
+    kept_stage1_mean REAL,
+    kept_stage2_mean REAL,
+    timings_ms TEXT,
+    method TEXT NOT NULL,
+    config_json TEXT NOT NULL,
+    model_id TEXT NOT NULL,
+    team_vla_version TEXT NOT NULL,
+    device TEXT,
+    dtype TEXT,
+    host TEXT,
+    pid INTEGER,
+    wall_s REAL,
+    video_path TEXT,
+    started_at TEXT NOT NULL,
+    finished_at TEXT,
+    PRIMARY KEY (run_key, task_id, trial)
+);
+"""
+
+
+def now_utc() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def latency_stats(values: Iterable[float]) -> dict[str, float | int | None]:
+    """mean / p50 / p90 (numpy's linear interpolation) and count of a list of latencies."""
+    arr = np.asarray(list(values), dtype=np.float64)
+    if arr.size == 0:
+        return {"mean": None, "p50": None, "p90": None, "count": 0}
+    return {
+        "mean": float(arr.mean()),
+        "p50": float(np.percentile(arr, 50)),
+        "p90": float(np.percentile(arr, 90)),
+        "count": int(arr.size),
+    }
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything that identifies a run (the key) plus descriptive labels."""
+
+    suite: str
+    method: str
+    config: dict[str, Any]
+    model_id: str
+    max_steps: int
+    seed: int
+    preset: str | None = None  # label only: the config is what counts
+
+    @property
+    def config_json(self) -> str:
+        return json.dumps(self.config, sort_keys=True)
+
+    @property
+    def key(self) -> str:
+        """16 hex digits over suite, method, config, model, max_steps and seed."""
+        ident = {
+            "suite": self.suite,
+            "method": self.method,
+            "config": self.config,
+            "model_id": self.model_id,
+            "max_steps": int(self.max_steps),
+            "seed": int(self.seed),
+        }
+        return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class EpisodeKey:
+    task_id: int
+    trial: int
+
+
+class StoreError(ValueError):
+    """The results database cannot be opened or written (message names the path)."""
+
+
+class ResultStore:
+    """The SQLite results file. One instance per process; safe across processes."""
+
+    def __init__(self, path: str | Path, timeout_s: float = 60.0, readonly: bool = False) -> None:
+        self.path = Path(path).expanduser()
+        self.readonly = readonly
+        if self.path.is_dir():
+            raise StoreError(f"--db {self.path} is a directory; expected a database file path")
+        if readonly:
+            self._open_readonly(timeout_s)
+            return
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise StoreError(f"cannot create the folder of --db {self.path}: {err.strerror or err}") from err
+        try:
+            self.conn = sqlite3.connect(str(self.path), timeout=timeout_s, isolation_level=None)
+            self.conn.row_factory = sqlite3.Row
+            self.conn.execute("PRAGMA journal_mode=WAL")
+            self.conn.execute("PRAGMA synchronous=NORMAL")
+            self.conn.executescript(_SCHEMA)
+            with self._tx():
+                self.conn.execute(
+                    "INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
+                )
+        except sqlite3.DatabaseError as err:
+            raise StoreError(f"cannot write the results database --db {self.path}: {err}") from err
+        self._check_version()
+
+    def _open_readonly(self, timeout_s: float) -> None:
+        if not self.path.is_file():
+            raise FileNotFoundError(f"results database not found: {self.path}")
+        try:
+            self.conn = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True, timeout=timeout_s)
+            self.conn.row_factory = sqlite3.Row
+            self._check_version()
+        except sqlite3.DatabaseError as err:
+            raise StoreError(f"{self.path} is not a team-vla results database: {err}") from err
+
+    def _check_version(self) -> None:
+        version = self.conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        if version is None or int(version["value"]) != SCHEMA_VERSION:
+            raise StoreError(
+                f"--db {self.path} has schema version {version['value'] if version else None}, "
+                f"this team-vla reads and writes version {SCHEMA_VERSION}"
+            )
+
+    # ------------------------------------------------------------------ plumbing
+    def _tx(self) -> "_Transaction":
+        return _Transaction(self.conn)
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def __enter__(self) -> "ResultStore":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ runs
+    def ensure_run(self, run: RunSpec, version: str) -> str:
+        """Register ``run`` (idempotent) and return its key."""
+        with self._tx():
+            self.conn.execute(
+                "INSERT OR IGNORE INTO runs(run_key, suite, method, preset, config_json, model_id, max_steps, "
+                "seed, team_vla_version, created_at) VALUES (?,?,?,?,?,?,?,?,?,?)",
+                (
+                    run.key,
+                    run.suite,
+                    run.method,
+                    run.preset,
+                    run.config_json,
+                    run.model_id,
+                    int(run.max_steps),
+                    int(run.seed),
+                    version,
+                    now_utc(),
+                ),
+            )
+        return run.key
+
+    def finished(self, run_key: str) -> set[EpisodeKey]:
+        rows = self.conn.execute(
+            "SELECT task_id, trial FROM episodes WHERE run_key=? AND status='finished'", (run_key,)
+        ).fetchall()
+        return {EpisodeKey(r["task_id"], r["trial"]) for r in rows}
+
+    # ------------------------------------------------------------------ episodes
+    def mark_started(
+        self,
+        run: RunSpec,
+        *,
+        task_id: int,
+        task_name: str,
+        instruction: str,
+        trial: int,
+        seed: int,
+        version: str,
+        device: str | None = None,
+        dtype: str | None = None,
+    ) -> bool:
+        """Record that an episode starts. False if it is already finished (then skip it).
+
+        A ``started`` row left by an interrupted attempt is taken over (``attempts`` + 1).
+        """
+        with self._tx():
+            row = self.conn.execute(
+                "SELECT status FROM episodes WHERE run_key=? AND task_id=? AND trial=?", (run.key, task_id, trial)
+            ).fetchone()
+            if row is not None and row["status"] == "finished":
+                return False
+            if row is None:
+                self.conn.execute(
+                    "INSERT INTO episodes(run_key, suite, task_id, task_name, instruction, trial, seed, status, "
+                    "max_steps, method, config_json, model_id, team_vla_version, device, dtype, host, pid, "
+                    "started_at) VALUES (?,?,?,?,?,?,?,'started',?,?,?,?,?,?,?,?,?,?)",
+                    (
+                        run.key,
+                        run.suite,
+                        task_id,
+                        task_name,
+                        instruction,
+                        trial,
+                        seed,
+                        int(run.max_steps),
+                        run.method,
+                        run.config_json,
+                        run.model_id,
+                        version,
+                        device,
+                        dtype,
+                        socket.gethostname(),
+                        os.getpid(),
+                        now_utc(),
+                    ),
+                )
+            else:
+                self.conn.execute(
+                    "UPDATE episodes SET attempts=attempts+1, seed=?, started_at=?, pid=?, host=?, device=?, dtype=? "
+                    "WHERE run_key=? AND task_id=? AND trial=? AND status='started'",
+                    (seed, now_utc(), os.getpid(), socket.gethostname(), device, dtype, run.key, task_id, trial),
+                )
+        return True
+
+    def mark_finished(
+        self,
+        run_key: str,
+        *,
+        task_id: int,
+        trial: int,
+        success: bool,
+        steps: int,
+        latencies_ms: list[float],
+        kept_stage1: list[float],
+        kept_stage2: list[float],
+        timings_ms: dict[str, float] | None = None,
+        wall_s: float | None = None,
+        video_path: str | None = None,
+    ) -> bool:
+        """Store an episode's outcome; False if another process already finished it."""
+        lat = latency_stats(latencies_ms)
+        with self._tx():
+            cur = self.conn.execute(
+                "UPDATE episodes SET status='finished', success=?, steps=?, num_queries=?, latency_mean_ms=?, "
+                "latency_p50_ms=?, latency_p90_ms=?, latencies_ms=?, kept_stage1_mean=?, kept_stage2_mean=?, "
+                "timings_ms=?, wall_s=?, video_path=?, finished_at=? "
+                "WHERE run_key=? AND task_id=? AND trial=? AND status='started'",
+                (
+                    int(bool(success)),
+                    int(steps),
+                    lat["count"],
+                    lat["mean"],
+                    lat["p50"],
+                    lat["p90"],
+                    json.dumps([round(float(x), 3) for x in latencies_ms]),
+                    float(np.mean(kept_stage1)) if kept_stage1 else None,
+                    float(np.mean(kept_stage2)) if kept_stage2 else None,
+                    json.dumps(timings_ms or {}, sort_keys=True),
+                    wall_s,
+                    video_path,
+                    now_utc(),
+                    run_key,
+                    task_id,
+                    trial,
+                ),
+            )
+            return cur.rowcount == 1
+
+    # ------------------------------------------------------------------ reading
+    def runs(self) -> list[sqlite3.Row]:
+        return self.conn.execute("SELECT * FROM runs ORDER BY created_at, run_key").fetchall()
+
+    def episodes(self, run_key: str | None = None, status: str | None = None) -> list[sqlite3.Row]:
+        sql = "SELECT * FROM episodes"
+        clauses, args = [], []
+        if run_key is not None:
+            clauses.append("run_key=?")
+            args.append(run_key)
+        if status is not None:
+            clauses.append("status=?")
+            args.append(status)
+        if clauses:
+            sql += " WHERE " + " AND ".join(clauses)
+        return self.conn.execute(sql + " ORDER BY run_key, task_id, trial", args).fetchall()
+
+
+class _Transaction:
+    """``BEGIN IMMEDIATE`` ... ``COMMIT`` (rollback on error): one writer at a time."""
+
+    def __init__(self, conn: sqlite3.Connection) -> None:
+        self.conn = conn
+
+    def __enter__(self) -> sqlite3.Connection:
+        self.conn.execute("BEGIN IMMEDIATE")
+        return self.conn
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is None:
+            self.conn.execute("COMMIT")
+        else:
+            self.conn.execute("ROLLBACK")
