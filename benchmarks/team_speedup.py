@@ -90,7 +90,7 @@ def main() -> None:
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
             t = time.perf_counter()
-            model.predict_action(frames, INSTRUCTION, proprio)
+            model.predict_action(frames, INSTRUCTION, proprio, unnorm_key="libero_spatial_no_noops")
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
             total = time.perf_counter() - t

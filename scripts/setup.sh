@@ -11,5 +11,5 @@ fi
 PIP=".venv/bin/python -m pip"
 $PIP install -q --upgrade "pip>=23" 2>&1 | grep -v '^WARNING: Location' || true
 $PIP install -q "torch==2.14.1" "torchvision==0.29.1" 2>&1 | grep -v '^WARNING: Location' || true
-$PIP install -q -e ".[dev,libero]" 2>&1 | grep -v '^WARNING: Location' || true
+$PIP install -q -e ".[dev,libero,video]" 2>&1 | grep -v '^WARNING: Location' || true
 .venv/bin/python -c "import torch, timm, team_vla; print('team-vla', team_vla.__version__, '| torch', torch.__version__, '| timm', timm.__version__)"
