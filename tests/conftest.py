@@ -29,6 +29,15 @@ def golden_dir() -> Path:
     return path
 
 
+@pytest.fixture(scope="session")
+def tf_frames(golden_dir: Path) -> dict:
+    """The official TensorFlow image pipeline's output at every step (``preprocess_tf.npz``)."""
+    import numpy as np
+
+    with np.load(golden_dir / "preprocess_tf.npz") as data:
+        return {k: data[k] for k in data.files}
+
+
 def _write_case(golden: Path, case: str, folder: Path) -> Path:
     from team_vla.models.openvla_oft.recipe import write_official_checkpoint
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,21 +13,11 @@ SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 FRAMES = [f"{s}_{v}" for s in SUITES for v in ("agentview", "wrist")]
 
 
-def _golden_path() -> Path:
-    """``$TEAM_VLA_GOLDEN_DIR`` or ``<repo>/../shared/reference/oft_golden``."""
-    env = os.environ.get("TEAM_VLA_GOLDEN_DIR")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "oft_golden"
 
 
 @pytest.fixture(scope="module")
-def golden() -> dict[str, np.ndarray]:
-    path = _golden_path() / "preprocess_tf.npz"
-    if not path.is_file():
-        pytest.fail(f"golden data missing: {path} (set TEAM_VLA_GOLDEN_DIR)", pytrace=False)
-    with np.load(path) as data:
-        return {k: data[k] for k in data.files}
+def golden(tf_frames: dict) -> dict[str, np.ndarray]:
+    return tf_frames
 
 
 def _diff(a: np.ndarray, b: np.ndarray) -> tuple[int, float]:

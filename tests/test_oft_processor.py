@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -30,11 +29,6 @@ SENTENCES = [
 TASK = "Pick up the Black bowl next to the cookie box"
 
 
-def _golden_path() -> Path:
-    env = os.environ.get("TEAM_VLA_GOLDEN_DIR")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[1] / ".." / "shared" / "reference" / "oft_golden"
 
 
 # ---------------------------------------------------------------------------- tokenizer files
@@ -206,12 +200,8 @@ def test_synthetic_rejects_bad_sizes():
 
 # ---------------------------------------------------------------------------- full call
 @pytest.fixture(scope="module")
-def frames() -> dict[str, np.ndarray]:
-    path = _golden_path() / "preprocess_tf.npz"
-    if not path.is_file():
-        pytest.fail(f"golden data missing: {path} (set TEAM_VLA_GOLDEN_DIR)", pytrace=False)
-    with np.load(path) as data:
-        return {k: data[k] for k in data.files}
+def frames(tf_frames: dict) -> dict[str, np.ndarray]:
+    return tf_frames
 
 
 def test_call_matches_tf_pipeline_and_view_order(frames):
