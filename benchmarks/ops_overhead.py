@@ -15,6 +15,7 @@ import torch
 
 from team_vla.bench.timing import environment, time_call, write_json
 from team_vla.config import TeamConfig
+from team_vla.compress.layout import gather_tokens
 from team_vla.compress.team import TeamCompressor
 from team_vla.ops import rank_by_guidance, soft_bipartite_merge
 
@@ -42,9 +43,7 @@ def main() -> None:
     def stage2() -> None:
         scores = rank_by_guidance(visual, guides)
         order = torch.argsort(scores, dim=1, descending=True, stable=True)
-        src = torch.gather(visual, 1, order[:, :80, None].expand(-1, -1, d))
-        tgt = torch.gather(visual, 1, order[:, 80:, None].expand(-1, -1, d))
-        soft_bipartite_merge(src, tgt)
+        soft_bipartite_merge(gather_tokens(visual, order[:, :80]), gather_tokens(visual, order[:, 80:]))
 
     merge = time_call(stage2, args.repeats, warmup=10)
     total = stage1.median_ms + merge.median_ms

@@ -207,11 +207,13 @@ def pack_positions(mask: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def gather_tokens(x: Tensor, index: Tensor) -> Tensor:
-    """``x[b, index[b]]`` for a (B, S, ...) tensor and a (B, S') index."""
-    if x.dim() == 2:
-        return torch.gather(x, 1, index)
-    expanded = index.reshape(*index.shape, *([1] * (x.dim() - 2))).expand(*index.shape, *x.shape[2:])
-    return torch.gather(x, 1, expanded)
+    """``x[b, index[b]]`` for a (B, S, ...) tensor and a (B, S') index.
+
+    Advanced indexing copies whole rows; ``torch.gather`` with an index expanded over the
+    hidden size was several times slower on CPU at D = 4096.
+    """
+    rows = torch.arange(x.shape[0], device=x.device).unsqueeze(1)
+    return x[rows, index]
 
 
 def roles_of(layout: TokenLayout, b: int) -> list[Role]:

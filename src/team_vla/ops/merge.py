@@ -19,9 +19,9 @@ _EPS = 1e-12  # as F.normalize: a zero vector has cosine 0, not NaN
 
 
 def _rms(x: Tensor) -> Tensor:
-    """Parameter-free RMS normalisation in float32."""
-    x = x.float()
-    return x * torch.rsqrt(x.pow(2).mean(dim=-1, keepdim=True) + RMS_EPS)
+    """Parameter-free RMS normalisation of a float32 tensor (one pass for the norm)."""
+    mean_square = torch.linalg.vector_norm(x, dim=-1, keepdim=True).square() / x.shape[-1]
+    return x * torch.rsqrt(mean_square + RMS_EPS)
 
 
 def _check_pair(a_name: str, a: Tensor, b_name: str, b: Tensor) -> None:
@@ -72,7 +72,7 @@ def rank_by_guidance(visual: Tensor, guide: Tensor, guide_mask: Tensor | None = 
 def merge_weights(sources: Tensor, targets: Tensor) -> Tensor:
     """(B, Nt, Ns) float32 ``softmax(rms(T) @ rms(S).T / sqrt(d), dim=-1)``."""
     d = sources.shape[-1]
-    sim = torch.matmul(_rms(targets), _rms(sources).transpose(1, 2)) / math.sqrt(d)
+    sim = torch.matmul(_rms(targets.float()), _rms(sources.float()).transpose(1, 2)) / math.sqrt(d)
     return sim.softmax(dim=-1)
 
 
@@ -90,11 +90,12 @@ def soft_bipartite_merge(sources: Tensor, targets: Tensor, target_mask: Tensor |
     if targets.shape[1] == 0:
         check_finite("sources", sources)
         return sources.clone()
-    weights = merge_weights(sources, targets)  # (B, Nt, Ns)
+    src, tgt = sources.float(), targets.float()  # converted once (no-ops for float32)
+    weights = merge_weights(src, tgt)  # (B, Nt, Ns)
     _check_result(weights, ("sources", sources), ("targets", targets))
     if target_mask is not None:
         weights = weights * target_mask.unsqueeze(-1).to(weights.dtype)
-    absorbed = torch.matmul(weights.transpose(1, 2), targets.float())  # (B, Ns, D)
+    absorbed = torch.matmul(weights.transpose(1, 2), tgt)  # (B, Ns, D)
     mass = weights.sum(dim=1)  # (B, Ns)
-    merged = (sources.float() + absorbed) / (1.0 + mass).unsqueeze(-1)
+    merged = (src + absorbed) / (1.0 + mass).unsqueeze(-1)
     return merged.to(sources.dtype)
