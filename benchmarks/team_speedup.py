@@ -63,6 +63,7 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", default=None, help="subset of config names (full always runs)")
     parser.add_argument("--paper-kept", type=int, default=196)
     parser.add_argument("--paper-m", type=int, default=80)
+    parser.add_argument("--profile-layers", action="store_true", help="also time every decoder layer (where the time goes)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
 
@@ -72,6 +73,7 @@ def main() -> None:
     cfg = OFTConfig.full_size() if args.config == "full" else OFTConfig.tiny()
     model = OpenVLAOFT.random(cfg, seed=0, dtype=dtype).to(device).eval()
     print(f"built {args.config} model in {time.perf_counter() - t0:.1f} s ({args.dtype}, {device})", flush=True)
+    model.profile_layers = args.profile_layers
     frames, proprio = make_inputs(0)
     methods = configs(args.paper_kept, args.paper_m)
     if args.only:
@@ -82,7 +84,7 @@ def main() -> None:
             for k, v in methods.items()
         }
 
-    samples: dict[str, dict[str, list[float]]] = {k: {"total": [], "backbone": [], "overhead": []} for k in methods}
+    samples: dict[str, dict[str, list[float]]] = {k: {"total": [], "backbone": [], "overhead": [], "vision": [], "layers": []} for k in methods}
     tokens: dict[str, Any] = {}
     for round_ in range(args.warmup + args.repeats):
         for name, team in methods.items():
@@ -100,6 +102,10 @@ def main() -> None:
             samples[name]["total"].append(total * 1e3)
             samples[name]["backbone"].append(st.timings_ms["backbone"])
             samples[name]["overhead"].append(st.timings_ms.get("stage1", 0.0) + st.timings_ms.get("stage2", 0.0))
+            samples[name]["vision"].append(st.timings_ms["vision"])
+            layer_ms = [v for k, v in sorted(st.timings_ms.items()) if k.startswith("backbone.layer")]
+            samples[name]["layers"].append(sum(layer_ms))
+            samples[name].setdefault("per_layer", []).append(layer_ms)
             tokens[name] = {
                 "visual_after_stage1": st.visual_after_stage1[0] if st.visual_after_stage1 else None,
                 "visual_after_stage2": st.visual_after_stage2[0] if st.visual_after_stage2 else None,
@@ -144,13 +150,28 @@ def main() -> None:
             "speedup_backbone_flops_ideal": ideal,
             "realised_over_ideal": (full_bb / bb) / ideal,
             "overhead_percent_of_full_forward": 100 * ovh / full_total,
+            "vision_ms": {"median": statistics.median(s["vision"])},
         }
+        if args.profile_layers:
+            per_layer = [statistics.median(col) for col in zip(*s["per_layer"])]
+            row["per_layer_ms_median"] = per_layer
+            row["backbone_outside_layers_ms"] = bb - statistics.median(s["layers"])
         rows.append(row)
         print(
             f"{name:<30}{kept1:>7}{kept2:>7}{total:>10.1f}{bb:>9.1f}{row['speedup_predict_action']:>8.2f}x"
             f"{row['speedup_backbone']:>6.2f}x{ideal:>8.2f}x{row['realised_over_ideal']:>11.2f}{ovh:>8.2f}"
             f"{row['overhead_percent_of_full_forward']:>6.2f}%"
         )
+    if args.profile_layers:
+        print("\nwhere the backbone time goes (medians, ms):")
+        for row in rows:
+            per = row["per_layer_ms_median"]
+            seq = row["seq_len_per_layer"]
+            groups: dict[int, list[float]] = {}
+            for n, t in zip(seq, per):
+                groups.setdefault(n, []).append(t)
+            desc = ", ".join(f"{len(ts)} layers at {n} tokens: {statistics.fmean(ts):.1f}/layer" for n, ts in groups.items())
+            print(f"  {row['config']:<28} {desc}; outside the layers {row['backbone_outside_layers_ms']:.1f}")
     print(
         f"\n{args.repeats} timed rounds after {args.warmup} warm-up, interleaved; medians. 'x ideal' = backbone FLOPs"
         " of the full model over TEAM's (its own matmuls included) at the token counts that ran."
