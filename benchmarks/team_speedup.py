@@ -136,6 +136,10 @@ def main() -> None:
                 n_instr, 512, kept1, team.merge_budget, n_instr + 56, cfg.text.hidden_size
             )
         ideal = full_flops / (flops.backbone + flops.method)
+        # Paired ratios: each round's full run against the same round's TEAM run, then the
+        # median over rounds. Robust to this machine's speed drifting between rounds.
+        paired_total = statistics.median(f / t for f, t in zip(samples["full"]["total"], s["total"]))
+        paired_bb = statistics.median(f / t for f, t in zip(samples["full"]["backbone"], s["backbone"]))
         row = {
             "config": name,
             "team_config": team.to_dict() if team is not None else None,
@@ -145,10 +149,12 @@ def main() -> None:
             "predict_action_ms": {"median": total, "samples": s["total"]},
             "backbone_ms": {"median": bb, "samples": s["backbone"]},
             "overhead_ms": {"median": ovh, "samples": s["overhead"]},
-            "speedup_predict_action": full_total / total,
-            "speedup_backbone": full_bb / bb,
+            "speedup_predict_action": paired_total,
+            "speedup_backbone": paired_bb,
+            "speedup_predict_action_of_medians": full_total / total,
+            "speedup_backbone_of_medians": full_bb / bb,
             "speedup_backbone_flops_ideal": ideal,
-            "realised_over_ideal": (full_bb / bb) / ideal,
+            "realised_over_ideal": paired_bb / ideal,
             "overhead_percent_of_full_forward": 100 * ovh / full_total,
             "vision_ms": {"median": statistics.median(s["vision"])},
         }
@@ -173,7 +179,8 @@ def main() -> None:
             desc = ", ".join(f"{len(ts)} layers at {n} tokens: {statistics.fmean(ts):.1f}/layer" for n, ts in groups.items())
             print(f"  {row['config']:<28} {desc}; outside the layers {row['backbone_outside_layers_ms']:.1f}")
     print(
-        f"\n{args.repeats} timed rounds after {args.warmup} warm-up, interleaved; medians. 'x ideal' = backbone FLOPs"
+        f"\n{args.repeats} timed rounds after {args.warmup} warm-up, interleaved; times are medians, speed-ups the"
+        " median over rounds of (full / config) in the same round. 'x ideal' = backbone FLOPs"
         " of the full model over TEAM's (its own matmuls included) at the token counts that ran."
     )
     write_json(
