@@ -18,10 +18,32 @@ RMS_EPS = 1e-6
 _EPS = 1e-12  # as F.normalize: a zero vector has cosine 0, not NaN
 
 
-def _rms(x: Tensor) -> Tensor:
-    """Parameter-free RMS normalisation of a float32 tensor (one pass for the norm)."""
-    mean_square = torch.linalg.vector_norm(x, dim=-1, keepdim=True).square() / x.shape[-1]
-    return x * torch.rsqrt(mean_square + RMS_EPS)
+def product_dtype(x: Tensor) -> torch.dtype:
+    """Dtype of stage 2's matrix products for inputs like ``x``.
+
+    float32, except bfloat16 (or, on CUDA, float16) inputs on hardware with native 16-bit
+    matmul (CUDA; a CPU with AVX512-BF16 or AMX): there the products run in the input dtype
+    with float32 accumulation, about twice as fast at these sizes, while norms, the RMS
+    scaling, the softmax and the final average stay float32. The merged tokens are cast
+    back to the model's 16-bit dtype anyway.
+    """
+    if x.dtype == torch.bfloat16:
+        if x.device.type == "cuda":
+            return torch.bfloat16
+        if x.device.type == "cpu":
+            fast = getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)() or getattr(
+                torch.cpu, "_is_amx_tile_supported", lambda: False
+            )()
+            return torch.bfloat16 if fast else torch.float32
+    if x.dtype == torch.float16 and x.device.type == "cuda":
+        return torch.float16
+    return torch.float32
+
+
+def _inv_rms(x: Tensor) -> Tensor:
+    """(B, N) float32 ``1 / sqrt(mean(x^2) + eps)``: the parameter-free RMS norm's scale."""
+    norm = torch.linalg.vector_norm(x, dim=-1, dtype=torch.float32)
+    return torch.rsqrt(norm.square() / x.shape[-1] + RMS_EPS)
 
 
 def _check_pair(a_name: str, a: Tensor, b_name: str, b: Tensor) -> None:
@@ -59,10 +81,10 @@ def rank_by_guidance(visual: Tensor, guide: Tensor, guide_mask: Tensor | None = 
     _check_mask("guide_mask", guide_mask, tuple(guide.shape[:2]))
     if guide.shape[1] == 0 or (guide_mask is not None and not bool(guide_mask.any(dim=1).all())):
         raise ValueError("guide is empty for at least one sample: every sample needs >= 1 guide token (G >= 1)")
-    vis, gd = visual.float(), guide.float()
-    dots = torch.matmul(vis, gd.transpose(1, 2))  # (B, N, G); then divide by the norms
-    norms = torch.linalg.vector_norm(vis, dim=-1).clamp_min(_EPS).unsqueeze(-1)
-    sim = dots / norms / torch.linalg.vector_norm(gd, dim=-1).clamp_min(_EPS).unsqueeze(1)
+    mm = product_dtype(visual)
+    dots = torch.matmul(visual.to(mm), guide.to(mm).transpose(1, 2)).float()  # (B, N, G)
+    norms = torch.linalg.vector_norm(visual, dim=-1, dtype=torch.float32).clamp_min(_EPS).unsqueeze(-1)
+    sim = dots / norms / torch.linalg.vector_norm(guide, dim=-1, dtype=torch.float32).clamp_min(_EPS).unsqueeze(1)
     _check_result(sim, ("visual", visual), ("guide", guide))
     if guide_mask is not None:
         sim = sim.masked_fill(~guide_mask.unsqueeze(1), float("-inf"))
@@ -70,9 +92,16 @@ def rank_by_guidance(visual: Tensor, guide: Tensor, guide_mask: Tensor | None = 
 
 
 def merge_weights(sources: Tensor, targets: Tensor) -> Tensor:
-    """(B, Nt, Ns) float32 ``softmax(rms(T) @ rms(S).T / sqrt(d), dim=-1)``."""
+    """(B, Nt, Ns) float32 ``softmax(rms(T) @ rms(S).T / sqrt(d), dim=-1)``.
+
+    Computed as ``diag(1/rms_T) (T @ S.T) diag(1/rms_S)``: the same product with the RMS
+    scales (float32) applied to the small Nt x Ns result instead of to every token, so the
+    large inputs are never copied; the softmax is float32.
+    """
     d = sources.shape[-1]
-    sim = torch.matmul(_rms(targets.float()), _rms(sources.float()).transpose(1, 2)) / math.sqrt(d)
+    mm = product_dtype(sources)
+    dots = torch.matmul(targets.to(mm), sources.to(mm).transpose(1, 2)).float()
+    sim = dots * (_inv_rms(targets) / math.sqrt(d)).unsqueeze(-1) * _inv_rms(sources).unsqueeze(1)
     return sim.softmax(dim=-1)
 
 
@@ -90,12 +119,12 @@ def soft_bipartite_merge(sources: Tensor, targets: Tensor, target_mask: Tensor |
     if targets.shape[1] == 0:
         check_finite("sources", sources)
         return sources.clone()
-    src, tgt = sources.float(), targets.float()  # converted once (no-ops for float32)
-    weights = merge_weights(src, tgt)  # (B, Nt, Ns)
+    mm = product_dtype(sources)
+    weights = merge_weights(sources, targets)  # (B, Nt, Ns)
     _check_result(weights, ("sources", sources), ("targets", targets))
     if target_mask is not None:
         weights = weights * target_mask.unsqueeze(-1).to(weights.dtype)
-    absorbed = torch.matmul(weights.transpose(1, 2), tgt)  # (B, Ns, D)
+    absorbed = torch.matmul(weights.transpose(1, 2).to(mm), targets.to(mm)).float()  # (B, Ns, D)
     mass = weights.sum(dim=1)  # (B, Ns)
-    merged = (src + absorbed) / (1.0 + mass).unsqueeze(-1)
+    merged = (sources.float() + absorbed) / (1.0 + mass).unsqueeze(-1)
     return merged.to(sources.dtype)
