@@ -118,3 +118,17 @@ def test_rank_by_guidance_is_max_cosine_over_valid_guides() -> None:
 def test_merge_bad_input(fn, args, match) -> None:
     with pytest.raises(ValueError, match=match):
         fn(*args)
+
+
+def test_bf16_ranking_is_close_to_float32() -> None:
+    from team_vla.ops.merge import product_dtype
+
+    g = torch.Generator().manual_seed(5)
+    visual = torch.randn(1, 50, 256, generator=g)
+    guide = torch.randn(1, 12, 256, generator=g)
+    ref = rank_by_guidance(visual, guide)
+    low = rank_by_guidance(visual.bfloat16(), guide.bfloat16())
+    assert low.dtype == torch.float32
+    torch.testing.assert_close(low, ref, rtol=2e-2, atol=2e-2)
+    assert product_dtype(visual) == torch.float32  # float32 inputs: float32 products
+    assert product_dtype(visual.half()) == torch.float32  # no fast fp16 path on CPU
