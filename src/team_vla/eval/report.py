@@ -113,14 +113,11 @@ _COMPARISON_HEADER = (
 _HEADER = ("task", "name", "episodes", "success", "SR %", "lat mean", "p50", "p90 ms", "tok s1", "tok s2")
 
 
-def _row(label: str, name: str, agg: dict[str, Any]) -> tuple[str, ...]:
+def _metric_cells(agg: dict[str, Any]) -> tuple[str, ...]:
+    """Success rate, latency mean/p50/p90 and kept tokens, as table cells."""
     lat = agg["latency_ms"]
     sr = agg["success_rate"]
     return (
-        label,
-        name,
-        str(agg["episodes"]),
-        str(agg["successes"]),
         _fmt(None if sr is None else 100 * sr, ".1f"),
         _fmt(lat.get("mean"), ".1f"),
         _fmt(lat.get("p50"), ".1f"),
@@ -128,6 +125,10 @@ def _row(label: str, name: str, agg: dict[str, Any]) -> tuple[str, ...]:
         _fmt(agg["kept_stage1"], ".1f"),
         _fmt(agg["kept_stage2"], ".1f"),
     )
+
+
+def _row(label: str, name: str, agg: dict[str, Any]) -> tuple[str, ...]:
+    return (label, name, str(agg["episodes"]), str(agg["successes"]), *_metric_cells(agg))
 
 
 def _table(rows: list[tuple[str, ...]], right: set[int]) -> list[str]:
@@ -168,22 +169,9 @@ def format_report(summary: dict[str, Any], name_width: int = 48) -> str:
         rows = [_COMPARISON_HEADER]
         for run in summary["runs"]:
             agg = run["suite_total"]
-            sr = agg["success_rate"]
-            lat = agg["latency_ms"]
             rows.append(
-                (
-                    run["suite"],
-                    _method_label(run),
-                    run["model_id"],
-                    str(run["max_steps"]),
-                    str(agg["episodes"]),
-                    _fmt(None if sr is None else 100 * sr, ".1f"),
-                    _fmt(lat.get("mean"), ".1f"),
-                    _fmt(lat.get("p50"), ".1f"),
-                    _fmt(lat.get("p90"), ".1f"),
-                    _fmt(agg["kept_stage1"], ".1f"),
-                    _fmt(agg["kept_stage2"], ".1f"),
-                )
+                (run["suite"], _method_label(run), run["model_id"], str(run["max_steps"]), str(agg["episodes"]))
+                + _metric_cells(agg)
             )
         lines.extend(_table(rows, set(range(3, 11))))
     return "\n".join(lines).rstrip() + "\n"
