@@ -37,7 +37,8 @@ def make_compressor(method: MethodSpec) -> Compressor:
     )
 
 
-def _depth(model: object) -> int:
+def backbone_depth(model: object) -> int:
+    """Decoder layers of a compressible model (``num_backbone_layers``), or a ValueError."""
     depth = getattr(model, "num_backbone_layers", None)
     if not isinstance(depth, int):
         raise ValueError(
@@ -55,7 +56,7 @@ def compress(model: Compressible, method: MethodSpec) -> Compressible:
     (e.g. ``merge_layer`` below the backbone's depth) before it is attached.
     """
     compressor = make_compressor(method)
-    compressor.check_model(_depth(model))
+    compressor.check_model(backbone_depth(model))
     compressor.reset()
     model.compressor = compressor
     return model

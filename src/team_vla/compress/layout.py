@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, replace
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import torch
 from torch import Tensor
@@ -214,12 +214,3 @@ def gather_tokens(x: Tensor, index: Tensor) -> Tensor:
     """
     rows = torch.arange(x.shape[0], device=x.device).unsqueeze(1)
     return x[rows, index]
-
-
-def roles_of(layout: TokenLayout, b: int) -> list[Role]:
-    """Roles of sample ``b`` as a list (for debugging and docs)."""
-    return [Role(int(r)) for r in layout.roles[b].tolist()]
-
-
-def as_roles(values: Iterable[int]) -> tuple[Role, ...]:
-    return tuple(Role(int(v)) for v in values)

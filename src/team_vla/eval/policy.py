@@ -167,6 +167,7 @@ def build_policy(
     a key the checkpoint lacks fails here, before any episode runs.
     """
     import team_vla
+    from team_vla.compress.api import backbone_depth
     from team_vla.eval.protocol import get_suite
     from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
 
@@ -190,7 +191,7 @@ def build_policy(
         model_id = f"random:{random_model}:seed={model_seed}"
     if method == "team":
         preset = preset or suite
-        config = fit_to_depth(team_vla.TeamConfig.preset(preset), _depth(model))
+        config = fit_to_depth(team_vla.TeamConfig.preset(preset), backbone_depth(model))
         team_vla.compress(model, config)
         config_dict = dataclasses.asdict(config)
     else:
@@ -208,9 +209,3 @@ def build_policy(
     info = PolicyInfo(model_id, method, preset, config_dict, str(device), dtype)
     return OFTPolicy(model, key, info)
 
-
-def _depth(model: Any) -> int:
-    depth = getattr(model, "num_backbone_layers", None)
-    if isinstance(depth, int):
-        return depth
-    return int(model.config.text.num_hidden_layers)

@@ -24,7 +24,7 @@ and the final RMSNorm. There are no vocabulary logits.
 
 from __future__ import annotations
 
-import time
+import contextlib
 from dataclasses import replace
 from typing import Callable
 
@@ -32,7 +32,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from team_vla.compress.base import CompressionStats, Compressor, SequenceState
+from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
 from team_vla.models.openvla_oft.config import LlamaTextConfig
 
 __all__ = [
@@ -211,27 +211,26 @@ class LlamaBackbone(nn.Module):
         cos = sin = None
         masks: tuple[Tensor | None, Tensor | None] = (None, None)
         for i, layer in enumerate(self.layers):
-            t0 = _clock(state.hidden) if layer_stats is not None else 0.0
-            state = compressor.before_layer(i, state)
-            compressor.stats.seq_len_per_layer.append(state.layout.lengths().tolist())
-            if state.position_ids is not pos_seen:  # re-derive RoPE only when a hook changed S
-                cos, sin = rope_cos_sin(state.position_ids, cfg.head_dim, cfg.rope_theta, state.hidden.dtype)
-                pos_seen = state.position_ids
-            if state.layout is not layout_seen:
-                masks = key_padding_masks(state.layout.valid, state.hidden.dtype)
-                layout_seen = state.layout
-            want = i in compressor.attention_layers
-            hook = None
-            if i in compressor.kv_layers:
-                hook = _kv_hook(compressor, i, state)
-            hidden, probs = layer(state.hidden, cos, sin, masks, want_probs=want, kv_hook=hook)
-            state = replace(state, hidden=hidden)
-            if want:
-                compressor.after_attention(i, probs, state)
-            if layer_stats is not None:
-                dt = (_clock(state.hidden) - t0) * 1e3
-                key = f"backbone.layer{i:02d}"
-                layer_stats.timings_ms[key] = layer_stats.timings_ms.get(key, 0.0) + dt
+            timer = (
+                Timer(layer_stats, f"backbone.layer{i:02d}", state.hidden.device)
+                if layer_stats is not None
+                else contextlib.nullcontext()
+            )
+            with timer:
+                state = compressor.before_layer(i, state)
+                compressor.stats.seq_len_per_layer.append(state.layout.lengths().tolist())
+                if state.position_ids is not pos_seen:  # re-derive RoPE only when a hook changed S
+                    cos, sin = rope_cos_sin(state.position_ids, cfg.head_dim, cfg.rope_theta, state.hidden.dtype)
+                    pos_seen = state.position_ids
+                if state.layout is not layout_seen:
+                    masks = key_padding_masks(state.layout.valid, state.hidden.dtype)
+                    layout_seen = state.layout
+                want = i in compressor.attention_layers
+                hook = _kv_hook(compressor, i, state) if i in compressor.kv_layers else None
+                hidden, probs = layer(state.hidden, cos, sin, masks, want_probs=want, kv_hook=hook)
+                state = replace(state, hidden=hidden)
+                if want:
+                    compressor.after_attention(i, probs, state)
         compressor.end(state)
         return replace(state, hidden=self.norm(state.hidden))
 
@@ -241,9 +240,3 @@ def _kv_hook(compressor: Compressor, layer: int, state: SequenceState) -> KVHook
         return compressor.transform_kv(layer, k, v, state)
 
     return hook
-
-
-def _clock(ref: Tensor) -> float:
-    if ref.device.type == "cuda":
-        torch.cuda.synchronize(ref.device)
-    return time.perf_counter()
