@@ -144,6 +144,14 @@ def test_kept_tokens_from_stats() -> None:
     assert kept_tokens(None) == (None, None)
 
 
+def test_kept_tokens_of_each_batch_row() -> None:
+    """The server reports per request: row r reads row r, never row 0."""
+    stats = CompressionStats(visual_in=[512, 512], visual_after_stage1=[[70, 76], [10, 20]], visual_after_stage2=[50, 25])
+    assert kept_tokens(stats, 0) == (146.0, 50.0)
+    assert kept_tokens(stats, 1) == (30.0, 25.0)
+    assert kept_tokens(CompressionStats(visual_in=[512, 256]), 1) == (256.0, 256.0)
+
+
 def test_fit_to_depth_moves_the_merge_layer_to_the_same_relative_depth() -> None:
     from team_vla.config import TeamConfig
 

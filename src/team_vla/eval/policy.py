@@ -60,23 +60,23 @@ class PolicyInfo:
         return json.dumps(self.config, sort_keys=True)
 
 
-def kept_tokens(stats: Any) -> tuple[float | None, float | None]:
-    """(after stage 1, after stage 2) visual tokens of sample 0 from a ``CompressionStats``.
+def kept_tokens(stats: Any, row: int = 0) -> tuple[float | None, float | None]:
+    """(after stage 1, after stage 2) visual tokens of sample ``row`` from a ``CompressionStats``.
 
     A method that leaves a stage untouched reports nothing for it: stage 1 then falls back
     to the model's visual input count and stage 2 to stage 1.
     """
     if stats is None:
         return None, None
-    s1: float | None = None
     after1 = getattr(stats, "visual_after_stage1", None) or []
     visual_in = getattr(stats, "visual_in", None) or []
-    if after1:
-        s1 = float(sum(after1[0]))
-    elif visual_in:
-        s1 = float(visual_in[0])
     after2 = getattr(stats, "visual_after_stage2", None) or []
-    s2 = float(after2[0]) if after2 else s1
+    s1: float | None = None
+    if len(after1) > row:
+        s1 = float(sum(after1[row]))
+    elif len(visual_in) > row:
+        s1 = float(visual_in[row])
+    s2 = float(after2[row]) if len(after2) > row else s1
     return s1, s2
 
 

@@ -30,6 +30,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from team_vla.compress.base import Compressor
+from team_vla.eval.policy import kept_tokens
 from team_vla.serve.rows import RowwiseCompressor, is_stateless
 from team_vla.serve.wire import ActRequest, RequestError
 
@@ -56,16 +57,6 @@ class ModelError(RuntimeError):
     def __init__(self, error_id: str) -> None:
         super().__init__(f"model error {error_id}")
         self.error_id = error_id
-
-
-def _kept(stats: Any, row: int) -> tuple[float | None, float | None]:
-    """(stage 1, stage 2) visual tokens of sample ``row`` (see eval.policy.kept_tokens)."""
-    after1 = getattr(stats, "visual_after_stage1", None) or []
-    visual_in = getattr(stats, "visual_in", None) or []
-    after2 = getattr(stats, "visual_after_stage2", None) or []
-    s1 = float(sum(after1[row])) if len(after1) > row else (float(visual_in[row]) if len(visual_in) > row else None)
-    s2 = float(after2[row]) if len(after2) > row else s1
-    return s1, s2
 
 
 class Sessions:
@@ -150,7 +141,7 @@ class Engine:
         for i in range(len(requests)):
             stats = self.model.last_stats if shared else compressors[i].stats
             row = i if shared else 0
-            s1, s2 = _kept(stats, row)
+            s1, s2 = kept_tokens(stats, row)
             timings = dict(getattr(self.model.last_stats, "timings_ms", {}) or {})
             answers.append(Answer(np.asarray(actions[i], dtype=np.float64), len(requests), forward_ms, s1, s2, timings))
         return answers
