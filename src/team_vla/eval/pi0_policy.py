@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from team_vla.eval.policy import PolicyInfo, QueryResult, checkpoint_fingerprint, kept_tokens
+from team_vla.eval.policy import PolicyInfo, QueryResult, checkpoint_fingerprint, kept_tokens, method_options
 from team_vla.eval.protocol import ACTION_DIM, PolicyInput, check_chunk
 
 __all__ = ["RANDOM_PI0_MODELS", "PI0_MODELS", "REPLAN_STEPS", "Pi0Policy", "build_pi0_policy", "pi0_action_transform"]
@@ -86,18 +86,11 @@ def build_pi0_policy(
     import torch
 
     import team_vla
-    from team_vla.eval.protocol import get_suite
     from team_vla.models.pi0 import Pi0, Pi0Config
 
-    get_suite(suite)
     if (checkpoint is None) == (random_model is None):
         raise ValueError("give exactly one of checkpoint (a folder) and random_model ('pi0-tiny', 'pi05-tiny')")
-    from team_vla.compress.api import make_options, registry
-
-    if method not in registry():
-        raise ValueError(f"method must be one of {', '.join(registry())}, got {method!r}")
-    if preset is not None and method != "team":
-        raise ValueError("--preset only applies to --method team")
+    checked = method_options(suite, method, preset, options)  # fails before the model loads
     if model is not None and model not in PI0_MODELS:
         raise ValueError(f"model must be one of {', '.join(PI0_MODELS)}, got {model!r}")
     dtypes = {"bfloat16": torch.bfloat16, "float32": torch.float32}
@@ -127,7 +120,7 @@ def build_pi0_policy(
         preset = preset or suite
         config_obj: Any = net.team_preset(preset).replace(**dict(options or {}))
     else:
-        config_obj = make_options(method, **dict(options or {}))
+        config_obj = checked
     team_vla.compress(net, config_obj)
     config_dict = {} if config_obj is None else dataclasses.asdict(config_obj)
     if net.tokenizer is None:

@@ -149,6 +149,23 @@ def _torch_dtype(name: str) -> Any:
     return table[name]
 
 
+def method_options(suite: str, method: str, preset: str | None, options: dict[str, Any] | None) -> Any:
+    """A registered method's checked options for a suite (both model families' policies).
+
+    TEAM's ``preset`` defaults to the suite's own; the suite, method and options are
+    checked before any model loads (each a ValueError naming what is allowed).
+    """
+    from team_vla.compress.api import make_options, registry
+    from team_vla.eval.protocol import get_suite
+
+    get_suite(suite)  # a ValueError naming the suites
+    if method not in registry():
+        raise ValueError(f"method must be one of {', '.join(registry())}, got {method!r}")
+    if preset is not None and method != "team":
+        raise ValueError("--preset only applies to --method team")
+    return make_options(method, **dict(options or {}), **({"preset": preset or suite} if method == "team" else {}))
+
+
 def build_policy(
     *,
     suite: str,
@@ -175,20 +192,12 @@ def build_policy(
     """
     import team_vla
     from team_vla.compress.api import backbone_depth
-    from team_vla.eval.protocol import get_suite
     from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
     from team_vla.models.openvla_oft.stats import suite_unnorm_key
 
-    get_suite(suite)  # a ValueError naming the suites
     if (checkpoint is None) == (random_model is None):
         raise ValueError("give exactly one of checkpoint (a folder) and random_model ('tiny')")
-    from team_vla.compress.api import make_options, registry
-
-    if method not in registry():
-        raise ValueError(f"method must be one of {', '.join(registry())}, got {method!r}")
-    if preset is not None and method != "team":
-        raise ValueError("--preset only applies to --method team")
-    opts = make_options(method, **dict(options or {}), **({"preset": preset or suite} if method == "team" else {}))
+    opts = method_options(suite, method, preset, options)
     if checkpoint is not None:
         folder = Path(checkpoint).expanduser()
         if not folder.is_dir():
