@@ -8,6 +8,7 @@ rows are packed and right-padded by :meth:`SequenceState.select`.
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -16,6 +17,18 @@ from team_vla.compress.base import Compressor, SequenceState, Timer
 from team_vla.compress.layout import Role, TokenLayout, gather_tokens, pack_positions
 from team_vla.config import TeamConfig
 from team_vla.ops import context_indices, expand_mask, find_anchors, rank_by_guidance, soft_bipartite_merge
+
+
+@dataclass(frozen=True)
+class Stage1Masks:
+    """Stage 1 of one forward, per sample: ``anchors`` and ``expanded`` (B, V, p, p) bool
+    (None when the config skips them), ``context`` the indices into the V*P visual tokens,
+    ``kept`` (B, V*P) bool, their union."""
+
+    anchors: Tensor | None
+    expanded: Tensor | None
+    context: Tensor
+    kept: Tensor
 
 
 class TeamCompressor(Compressor):
@@ -65,14 +78,19 @@ class TeamCompressor(Compressor):
     # ------------------------------------------------------------------ stage 1
     def visual_keep_mask(self, image_emb: Tensor, text_emb: Tensor, text_mask: Tensor, grid: int) -> Tensor:
         """(B, V*P) bool: anchors, their expansion and the context set (team-spec 1-9)."""
+        return self.stage1_masks(image_emb, text_emb, text_mask, grid).kept
+
+    def stage1_masks(self, image_emb: Tensor, text_emb: Tensor, text_mask: Tensor, grid: int) -> Stage1Masks:
+        """Stage 1's masks on the way to the kept set (what ``team_vla.compress.team_trace`` shows)."""
         cfg = self.config
         b, v, p, _ = image_emb.shape
+        anchors = expanded = None
         if cfg.use_anchors:
-            anchors = find_anchors(image_emb, text_emb, text_mask, scope=cfg.anchor_scope)
-            grid_mask = anchors.reshape(b, v, grid, grid)
+            anchors = find_anchors(image_emb, text_emb, text_mask, scope=cfg.anchor_scope).reshape(b, v, grid, grid)
+            grid_mask = anchors
             if cfg.use_expansion:
-                grid_mask = expand_mask(grid_mask, cfg.kernel_size, cfg.tau, self.generator)
-            keep = grid_mask.reshape(b, v * p)
+                grid_mask = expanded = expand_mask(grid_mask, cfg.kernel_size, cfg.tau, self.generator)
+            keep = grid_mask.reshape(b, v * p).clone()  # a copy: the masks above stay as they were
         else:
             keep = torch.zeros(b, v * p, dtype=torch.bool, device=image_emb.device)
         ctx = context_indices(v * p, cfg.context_ratio, device=image_emb.device)
@@ -86,7 +104,7 @@ class TeamCompressor(Compressor):
             )
             firsts = torch.arange(v, device=keep.device) * p
             keep[empty.nonzero(as_tuple=True)[0].unsqueeze(1), firsts.unsqueeze(0)] = True
-        return keep
+        return Stage1Masks(anchors=anchors, expanded=expanded, context=ctx, kept=keep)
 
     def before_backbone(self, state: SequenceState) -> SequenceState:
         layout = state.layout
