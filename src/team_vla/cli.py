@@ -180,9 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
     # where ``cmd_name(args) -> int`` raises CliError for bad input.
     from team_vla import quickstart
     from team_vla.serve import cli as serve_cli
+    from team_vla.viz import command as viz_command
 
     quickstart.register(sub)
     serve_cli.register(sub)
+    viz_command.register(sub)
     for register in EXTRA_SUBCOMMANDS:
         register(sub)
     return parser
