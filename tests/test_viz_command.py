@@ -126,7 +126,7 @@ def viz_run(tmp_path_factory, one_thread):
 def test_viz_writes_its_files(viz_run):
     rc, out = viz_run
     assert rc == 0
-    assert sorted(p.name for p in out.iterdir()) == ["fastv.png", "sparsevlm.png", "team.png", "viz.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["kept_fastv.png", "kept_sparsevlm.png", "team.png", "viz.json"]
     summary = json.loads((out / "viz.json").read_text())
     assert summary["random_weights"] is True and summary["instruction"] == INSTRUCTION
     team = summary["team"]
@@ -145,9 +145,9 @@ def test_pngs_have_their_size_and_are_not_blank(viz_run):
     summary = json.loads((out / "viz.json").read_text())
     columns = {"team": TEAM_COLUMNS}
     for name in ("fastv", "sparsevlm"):
-        columns[name] = 1 + len(summary["methods"][name]["points"])
+        columns[f"kept_{name}"] = 1 + len(summary["methods"][name]["points"])
     for name, cols in columns.items():
-        png = np.asarray(Image.open(out / f"{name}.png").convert("RGB")).astype(np.float32)
+        png = np.asarray(Image.open(out / summary["files"][name]["path"]).convert("RGB")).astype(np.float32)
         assert png.shape[1::-1] == figure_size_px(cols, 2) == tuple(summary["files"][name]["size"])
         assert (png < 250).any(axis=2).mean() > 0.3  # far from a white page
         for panel in summary["files"][name]["panels"]:
@@ -241,3 +241,25 @@ def test_libero_scene_is_the_first_query_of_trial_0(monkeypatch):
     assert (scene.raw[0] == NUM_NOOP_STEPS).all() and (scene.raw[1] == 255 - NUM_NOOP_STEPS).all()
     np.testing.assert_allclose(scene.proprio, [0.1, 0.2, 0.3, 0, 0, 0, 0.04, -0.04])
     assert "libero_goal task 3" in scene.source
+
+
+def test_viz_reads_a_checkpoint_folder(tiny_checkpoint, llama2_tokenizer_dir, tmp_path, one_thread):
+    """--checkpoint: an official-format folder (tiny recipe weights + the real Llama-2
+    tokenizer) loads and the figure is labelled with the folder,
+    not with the random-weights caption."""
+    import shutil
+
+    folder = shutil.copytree(tiny_checkpoint, tmp_path / "ckpt")
+    for name in ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "tokenizer.model"):
+        if (llama2_tokenizer_dir / name).is_file():
+            shutil.copy(llama2_tokenizer_dir / name, folder / name)
+    picture = tmp_path / "f.png"
+    Image.fromarray(np.random.default_rng(1).integers(0, 256, (128, 128, 3), dtype=np.uint8)).save(picture)
+    out = tmp_path / "out"
+    rc = cli.main(["viz", "--frame", str(picture), "--wrist", str(picture), "--instruction", "open the top drawer",
+                   "--checkpoint", str(folder), "--dtype", "float32", "--out", str(out)])
+    assert rc == 0
+    summary = json.loads((out / "viz.json").read_text())
+    assert summary["random_weights"] is False and summary["model"] == "checkpoint ckpt"
+    assert summary["team"]["counts"]["after_merge"] == 50 and sum(summary["team"]["counts"]["anchors"]) > 0
+    assert (out / "team.png").is_file()

@@ -2,7 +2,7 @@
 
 Writes ``team.png`` (the paper's Figures 3 and 4: anchors, density F, expanded mask,
 context, kept set after stage 1, sources after the merge, one row per view), one
-``<method>.png`` per ``--method`` (its kept set at each pruning point) and ``viz.json``
+``kept_<method>.png`` per ``--method`` (its kept set at each pruning point) and ``viz.json``
 (every count, mask and kept set of the figures as token ids, and where each panel lies in
 each PNG). Cheap checks run before LIBERO or a model is loaded.
 """
@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -262,7 +261,7 @@ def cmd_viz(args: argparse.Namespace) -> int:
             RANDOM_METHOD_CAPTION if args.random_model else model_label,
             f"{scene.source} | {model_label} | {label}",
         ]
-        files[name] = method_figure(frames, visual_in, points, m_header, views, out / f"{name}.png")
+        files[f"kept_{name}"] = method_figure(frames, visual_in, points, m_header, views, out / f"kept_{name}.png")
         summary["methods"][name] = {
             "options": dataclasses.asdict(opts) if opts is not None else {},
             "points": [
@@ -281,5 +280,5 @@ def cmd_viz(args: argparse.Namespace) -> int:
     (out / "viz.json").write_text(json.dumps(summary, indent=1))
     for k, r in files.items():
         print(f"{r.path}  ({r.size[0]} x {r.size[1]})")
-    print(f"{out / 'viz.json'}", file=sys.stdout)
+    print(out / "viz.json")
     return 0

@@ -128,14 +128,13 @@ def _grid_axes(fig, columns: int, rows: int) -> list[list]:  # type: ignore[no-u
 def _save(fig, canvas, axes, path: Path, frame_size: int) -> Rendered:  # type: ignore[no-untyped-def]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    canvas.draw()
+    fig.savefig(path, dpi=DPI, facecolor="white")  # draws once: the transforms below are final
     w, h = canvas.get_width_height()
     boxes = {}
     for r, row in enumerate(axes):
         for c, ax in enumerate(row):
             (x0, y0), (x1, y1) = ax.transData.transform([(-0.5, frame_size - 0.5), (frame_size - 0.5, -0.5)])
             boxes[(r, c)] = (float(x0), float(h - y1), float(x1), float(h - y0))
-    fig.savefig(path, dpi=DPI, facecolor="white")
     return Rendered(path, (w, h), boxes)
 
 
