@@ -64,6 +64,7 @@ class KeptSetRecorder(Compressor):
         self.inner = inner
         self.points: list[KeptSet] = []
         self.visual_in: KeptSet | None = None
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
 
     # the loop reads these on the compressor it holds: all of them are the method's own
     @property
@@ -109,6 +110,7 @@ class KeptSetRecorder(Compressor):
 
     def _note(self, layer: int, state: SequenceState) -> None:
         kept, unplaced = _kept_grid(state.layout)
+        assert self._last is not None, "begin() runs before the hooks"
         if not (np.array_equal(kept, self._last[0]) and np.array_equal(unplaced, self._last[1])):
             self.points.append(KeptSet(layer, kept, unplaced))
             self._last = (kept, unplaced)

@@ -117,6 +117,7 @@ class TeamTracer(TeamCompressor):
         super().__init__(config)
         self._stage1: Stage1Masks | None = None
         self._merge_trace: MergeTrace | None = None
+        self._grid_side = 0
 
     def begin(self, state: SequenceState) -> None:
         super().begin(state)
