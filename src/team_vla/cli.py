@@ -179,10 +179,14 @@ def build_parser() -> argparse.ArgumentParser:
     #   p = sub.add_parser("name", help=...); p.add_argument(...); p.set_defaults(func=cmd_name)
     # where ``cmd_name(args) -> int`` raises CliError for bad input.
     from team_vla import quickstart
+    from team_vla.bench import ablate as ablate_cli
+    from team_vla.bench import command as bench_cli
     from team_vla.serve import cli as serve_cli
 
     quickstart.register(sub)
     serve_cli.register(sub)
+    ablate_cli.register(sub)
+    bench_cli.register(sub)
     for register in EXTRA_SUBCOMMANDS:
         register(sub)
     return parser

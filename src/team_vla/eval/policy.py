@@ -161,6 +161,7 @@ def build_policy(
     dtype: str | None = None,
     model_seed: int = 0,
     unnorm_key: str | None = None,
+    random_layers: int | None = None,
 ) -> OFTPolicy:
     """Load (or build) the model, attach the method, and wrap it as a policy.
 
@@ -171,7 +172,9 @@ def build_policy(
     the checkpoint has it, else ``<suite>_no_noops``, as the official eval resolves it); a
     key the checkpoint lacks fails here, before any episode runs. ``method`` is any
     registered name (``team_vla.methods.available()``) and ``options`` its options; TEAM's
-    ``preset`` defaults to the suite's own.
+    ``preset`` defaults to the suite's own. ``random_layers`` gives a random model another
+    backbone depth (``team-vla ablate``: tiny width at the 7B's 32 layers); it is part of the
+    model id, so such runs never mix with the plain preset's.
     """
     import team_vla
     from team_vla.compress.api import backbone_depth
@@ -200,8 +203,15 @@ def build_policy(
         if random_model not in RANDOM_MODELS:
             raise ValueError(f"random model must be one of {', '.join(RANDOM_MODELS)}, got {random_model!r}")
         dtype = dtype or "float32"
-        model = OpenVLAOFT.random(OFTConfig.tiny(), seed=model_seed, dtype=_torch_dtype(dtype), device=device)
+        cfg = OFTConfig.tiny()
+        if random_layers is not None:
+            if isinstance(random_layers, bool) or not isinstance(random_layers, int) or random_layers < 1:
+                raise ValueError(f"random_layers must be an integer >= 1, got {random_layers!r}")
+            cfg = cfg.with_(text=dataclasses.replace(cfg.text, num_hidden_layers=random_layers))
+        model = OpenVLAOFT.random(cfg, seed=model_seed, dtype=_torch_dtype(dtype), device=device)
         model_id = f"random:{random_model}:seed={model_seed}"
+        if random_layers is not None:
+            model_id += f":layers={random_layers}"
     if opts is None:
         team_vla.compress(model, None)
         config_dict: dict[str, Any] = {}

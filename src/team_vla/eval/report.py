@@ -102,7 +102,17 @@ def summarize(store: ResultStore) -> dict[str, Any]:
                 "tasks": task_entries,
             }
         )
+        out[-1]["flops_percent_7b"] = _flops_7b(out[-1], finished)
     return {"database": str(store.path), "runs": out}
+
+
+def _flops_7b(run: dict[str, Any], finished: list[Any]) -> float | None:
+    """FLOPs % of the full model that the run's kept tokens would cost at the real 7B shape."""
+    from team_vla.bench.projection import run_flops_percent
+
+    total = run["suite_total"]
+    return run_flops_percent(run["method"], run["config"], run["model_id"], total["kept_stage1"],
+                             total["kept_stage2"], [r["instruction"] for r in finished])
 
 
 def _agg_dict(agg: Aggregate) -> dict[str, Any]:
@@ -124,7 +134,7 @@ def _method_label(run: dict[str, Any]) -> str:
 
 _COMPARISON_HEADER = (
     "suite", "method", "model", "max_steps", "episodes", "errors", "SR %", "lat mean ms", "p50", "p90", "tok s1",
-    "tok s2",
+    "tok s2", "FLOPs % @7B",
 )
 _HEADER = ("task", "name", "episodes", "success", "errors", "SR %", "lat mean", "p50", "p90 ms", "tok s1", "tok s2")
 
@@ -158,6 +168,13 @@ def _table(rows: list[tuple[str, ...]], right: set[int]) -> list[str]:
     return lines
 
 
+def _flops_text(run: dict[str, Any]) -> str:
+    value = run.get("flops_percent_7b")
+    if value is not None:
+        return f"{value:.1f} % of the full model (vision towers included)"
+    return "- (not an OpenVLA-OFT run, no kept tokens, or a method whose schedule two counts do not fix)"
+
+
 def format_report(summary: dict[str, Any], name_width: int = 48) -> str:
     """Human-readable tables: one per run, then a one-line-per-run comparison."""
     if not summary["runs"]:
@@ -181,6 +198,7 @@ def format_report(summary: dict[str, Any], name_width: int = 48) -> str:
             rows.append(_row(str(t["task_id"]), name, t))
         rows.append(_row("all", run["suite"], run["suite_total"]))
         lines.extend(_table(rows, right))
+        lines.append(f"FLOPs at the real 7B shape for these kept tokens: {_flops_text(run)}")
         if run["unfinished_episodes"]:
             lines.append(f"({run['unfinished_episodes']} episode(s) started but not finished: rerun to complete)")
         for err in run["errors"]:
@@ -197,6 +215,7 @@ def format_report(summary: dict[str, Any], name_width: int = 48) -> str:
                 (run["suite"], _method_label(run), run["model_id"], str(run["max_steps"]), str(agg["episodes"]),
                  str(agg["errors"]))
                 + _metric_cells(agg)
+                + (_fmt(run.get("flops_percent_7b"), ".1f"),)
             )
         lines.extend(_table(rows, set(range(3, len(_COMPARISON_HEADER)))))
     return "\n".join(lines).rstrip() + "\n"

@@ -1,0 +1,488 @@
+"""``team-vla ablate``: the paper's Tables 2, 3 and 4 as runnable studies.
+
+A study is a list of rows, each a configuration the paper reports (``components``: Table
+2, context sampling / most-similar token / expansion / merge budget; ``layer``: Table 3,
+merge before layer 1/4/8/16, merging vs pruning; ``tau``: Table 4; ``budget``: the final
+token count M on the suite's preset, the paper's "final token comparison"). Every row is
+evaluated through ``team-vla eval``'s own code (policy, runner, results store): one run
+key per row in the same SQLite file, so rerunning resumes and no row is computed twice.
+
+Per row it reports the visual tokens kept after stage 1 and after the merge (means over
+the run's own queries, from the store), the FLOPs % of the full model those counts cost at
+the real 7B shape (:mod:`team_vla.bench.projection`), the success rate with its episode
+count (from the store; a random-weight model's success says nothing about the method and
+the table says so), and with ``--latency`` the speed-up measured at the 7B shape on this
+machine (interleaved rounds against the full model in the same run; the labelled fallback
+on a CPU without native bfloat16). The paper's own numbers are printed beside each row.
+
+A random model runs at tiny width and the 7B's depth (32 layers, ``--layers`` to change),
+so every paper layer index (merge before layer 1, 4, 8, 16) is the layer that runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shlex
+import statistics
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from team_vla.config import TeamConfig
+
+STUDIES = ("components", "layer", "tau", "budget")
+#: a random model's depth in an ablation: the 7B's, so the paper's layer indices are real
+RANDOM_ABLATION_LAYERS = 32
+_SUITE_COLUMN = {"libero_spatial": "spatial", "libero_object": "object", "libero_goal": "goal", "libero_10": "long"}
+
+
+@dataclass(frozen=True)
+class PaperValue:
+    """The paper's figures for a row (A100 latency); None where it prints none."""
+
+    success: float | None = None
+    latency_ms: float | None = None
+    kept: float | None = None  # visual tokens left (512 - "Pruned", or the "Patches" column)
+
+    def text(self) -> str:
+        parts = [
+            "-" if self.success is None else f"{self.success:.1f} %",
+            "-" if self.latency_ms is None else f"{self.latency_ms:g} ms",
+            "-" if self.kept is None else f"{self.kept:g} tok",
+        ]
+        return " / ".join(parts)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One configuration of a study: ``config`` None is the full model (method none)."""
+
+    key: str  # short id, also the plot label
+    label: str  # the paper's row name
+    config: TeamConfig | None
+    paper: PaperValue = field(default_factory=PaperValue)
+    preset: str | None = None  # the preset the config came from (a label)
+
+    @property
+    def method(self) -> str:
+        return "none" if self.config is None else "team"
+
+
+def _full(paper: PaperValue | None = None) -> Row:
+    return Row("full", "OpenVLA-OFT (no compression)", None, paper or PaperValue())
+
+
+def study_rows(study: str, suite: str) -> list[Row]:
+    """The rows of ``study`` for ``suite`` (components and layer use the paper's LIBERO-10 values)."""
+    if study not in STUDIES:
+        raise ValueError(f"study must be one of {', '.join(STUDIES)}, got {study!r}")
+    if study == "components":  # Table 2 (LIBERO-10): tau 1, merge before layer 16
+        ctx = dict(use_anchors=False, merge_budget=None)
+        base = dict(context_ratio=0.25, kernel_size=3, tau=1, merge_layer=16)
+        rows = [_full(PaperValue(94.5, 109, 512))]
+        for u, (sr, ms, pruned) in {0.1: (80.1, 67.4, 461), 0.25: (88.6, 71.3, 384), 0.3: (91.7, 71.9, 358),
+                                    0.4: (92.1, 76.9, 307)}.items():
+            rows.append(Row(f"u={u}", f"+ context sampling (u = {u})", TeamConfig(context_ratio=u, **ctx),
+                            PaperValue(sr, ms, 512 - pruned)))
+        rows.append(Row("most-similar", "+ most similar token (u = 0.25, no expansion)",
+                        TeamConfig(**base, use_expansion=False, merge_budget=None), PaperValue(89.5, 71.9, 512 - 358)))
+        for k, (sr, ms, pruned) in {3: (93.8, 76.8, 302), 5: (94.1, 82.5, 249)}.items():
+            rows.append(Row(f"K={k}", f"+ token expanding (K = {k})",
+                            TeamConfig(**{**base, "kernel_size": k}, merge_budget=None), PaperValue(sr, ms, 512 - pruned)))
+        for m, (sr, ms, pruned) in {50: (88.3, 71.6, 462), 80: (93.8, 72.8, 432), 110: (92.8, 73.7, 402),
+                                    130: (93.8, 74.1, 372)}.items():
+            rows.append(Row(f"top-{m}", f"+ action-guided merging (top-{m})", TeamConfig(**base, merge_budget=m),
+                            PaperValue(sr, ms, 512 - pruned)))
+        return rows
+    if study == "layer":  # Table 3: final top-80, merge or prune before layer 1/4/8/16
+        paper = {1: ((72.6, 68.7), (74.2, 68.7)), 4: ((88.0, 70.2), (90.2, 70.2)), 8: ((90.4, 71.5), (92.2, 71.5)),
+                 16: ((93.8, 72.8), (92.1, 72.8))}
+        rows = [_full()]
+        for mode_index, mode in enumerate(("merge", "prune")):
+            for layer, values in paper.items():
+                sr, ms = values[mode_index]
+                cfg = TeamConfig.preset("libero_10", merge_layer=layer, merge_mode=mode)
+                rows.append(Row(f"{mode}@{layer}", f"token {'merging' if mode == 'merge' else 'pruning'}, layer {layer}",
+                                cfg, PaperValue(sr, ms, 80)))
+        return rows
+    if suite not in TeamConfig.preset_names():
+        raise ValueError(f"--study {study} uses the suite's preset: suite must be one of "
+                         f"{', '.join(TeamConfig.preset_names())}, got {suite!r}")
+    if study == "tau":  # Table 4: the suite's preset at tau 0 / 1 / 2
+        table = {
+            "libero_spatial": ((98.4, 85.1, 336), (99.2, 69.6, 151), (96.6, 68.8, 92)),
+            "libero_object": ((97.0, 88.5, 375), (96.6, 78.2, 245), (96.4, 77.2, 202)),
+            "libero_goal": ((97.6, 85.4, 323), (96.8, 76.0, 187), (95.2, 70.0, 150)),
+            "libero_10": ((95.6, 84.9, 335), (93.8, 77.2, 201), (90.0, 71.1, 160)),
+        }[suite]
+        rows = [_full()]
+        for tau, (sr, ms, patches) in enumerate(table):
+            rows.append(Row(f"tau={tau}", f"tau = {tau} ({_SUITE_COLUMN[suite]}, u = "
+                            f"{TeamConfig.preset(suite).context_ratio:g})", TeamConfig.preset(suite, tau=tau),
+                            PaperValue(sr, ms, patches), preset=suite))
+        return rows
+    # budget: the suite's preset with the final token count M swept (Table 2's last rows for LIBERO-10)
+    paper_m = {50: (88.3, 71.6, 50), 80: (93.8, 72.8, 80), 110: (92.8, 73.7, 110), 130: (93.8, 74.1, 140)}
+    rows = [_full(), Row("no-merge", "stage 1 only (no merge)", TeamConfig.preset(suite, merge_budget=None),
+                         preset=suite)]
+    for m in paper_m:
+        paper = PaperValue(*paper_m[m]) if suite == "libero_10" else PaperValue()
+        rows.append(Row(f"M={m}", f"merge to top-{m}", TeamConfig.preset(suite, merge_budget=m), paper, preset=suite))
+    return rows
+
+
+# ---------------------------------------------------------------------- running the rows
+@dataclass
+class RowResult:
+    row: Row
+    run_key: str
+    ran: int = 0
+    skipped: int = 0
+    episodes: int = 0
+    successes: int = 0
+    errors: int = 0
+    kept_stage1: float | None = None
+    kept_stage2: float | None = None
+    flops_percent_7b: float | None = None
+    latency: dict[str, Any] | None = None  # with --latency: the 7B measurement
+
+    @property
+    def success_text(self) -> str:
+        if not self.episodes:
+            return "no episodes"
+        return f"{self.successes}/{self.episodes} ({100 * self.successes / self.episodes:.0f} %)"
+
+
+def _aggregate(result: RowResult, rows: Sequence[Any]) -> list[str]:
+    """Counts and query-weighted kept tokens of a run's finished episodes; their instructions."""
+    s1 = s2 = 0.0
+    n1 = n2 = 0
+    for r in rows:
+        n = int(r["num_queries"] or 0)
+        if r["kept_stage1_mean"] is not None and n:
+            s1, n1 = s1 + float(r["kept_stage1_mean"]) * n, n1 + n
+        if r["kept_stage2_mean"] is not None and n:
+            s2, n2 = s2 + float(r["kept_stage2_mean"]) * n, n2 + n
+    result.episodes = len(rows)
+    result.successes = sum(int(r["success"]) for r in rows)
+    result.errors = sum(r["error_type"] is not None for r in rows)
+    result.kept_stage1 = s1 / n1 if n1 else None
+    result.kept_stage2 = s2 / n2 if n2 else None
+    return [r["instruction"] for r in rows]
+
+
+def _row_policy(base: Any, row: Row, depth: int) -> Any:
+    """The base policy's model with ``row``'s method attached, identified as that row."""
+    import team_vla
+    from team_vla.eval.policy import OFTPolicy, fit_to_depth
+
+    if row.config is None:
+        team_vla.compress(base.model, None)
+        info = dataclasses.replace(base.info, method="none", preset=None, config={})
+    else:
+        cfg = fit_to_depth(row.config, depth)
+        team_vla.compress(base.model, cfg)
+        info = dataclasses.replace(base.info, method="team", preset=row.preset, config=dataclasses.asdict(cfg))
+    return OFTPolicy(base.model, base.unnorm_key, info)
+
+
+@dataclass
+class Ablation:
+    study: str
+    suite: str
+    model_id: str
+    depth: int
+    max_steps: int
+    trials: int
+    tasks: tuple[int, ...]
+    results: list[RowResult]
+    latency_model: str | None = None
+    latency_note: str | None = None
+    files: dict[str, str] = field(default_factory=dict)
+
+
+def run_ablation(
+    study: str,
+    plan: Any,
+    store: Any,
+    *,
+    checkpoint: str | None = None,
+    random_model: str | None = None,
+    layers: int | None = None,
+    device: str = "cpu",
+    dtype: str | None = None,
+    version: str = "",
+    progress: bool = False,
+    log: Callable[[str], None] | None = None,
+    env_factory: Callable[[Any], Any] | None = None,
+    tasks: Sequence[Any] | None = None,
+    simulator: dict[str, str] | None = None,
+) -> Ablation:
+    """Evaluate every row of ``study`` (an :class:`~team_vla.eval.runner.EvalPlan` each) into ``store``."""
+    from team_vla.compress.api import backbone_depth
+    from team_vla.eval.libero_env import make_env, simulator_versions
+    from team_vla.eval.policy import build_policy
+    from team_vla.eval.runner import run_eval, run_spec_for
+    from team_vla.bench.projection import flops_percent_7b
+
+    rows = study_rows(study, plan.suite)
+    if random_model is not None and layers is None:
+        layers = RANDOM_ABLATION_LAYERS
+    base = build_policy(suite=plan.suite, checkpoint=checkpoint, random_model=random_model, method="none",
+                        device=device, dtype=dtype, random_layers=layers if random_model is not None else None)
+    depth = backbone_depth(base.model)
+    sim = simulator_versions() if simulator is None else simulator
+    policies = [_row_policy(base, row, depth) for row in rows]
+    keys = [run_spec_for(plan, p.info, sim).key for p in policies]
+    clash = [(a.key, b.key) for i, a in enumerate(rows) for j, b in enumerate(rows) if i < j and keys[i] == keys[j]]
+    if clash:
+        raise ValueError(f"rows {clash[0][0]!r} and {clash[0][1]!r} are the same configuration on a {depth}-layer "
+                         "backbone (one run key per row needs distinct configurations): use a deeper model (--layers)")
+    results: list[RowResult] = []
+    for row, policy in zip(rows, policies, strict=True):
+        if log is not None:
+            log(f"== row {row.key}: {row.label}")
+        _row_policy(base, row, depth)  # attach this row's method to the shared model
+        outcome = run_eval(plan, policy, store, version=version, progress=progress, env_factory=env_factory or make_env,
+                           tasks=tasks, log=log, simulator=sim)
+        result = RowResult(row, outcome.run_key, ran=outcome.ran, skipped=outcome.skipped)
+        finished = [r for r in store.episodes(outcome.run_key, status="finished")
+                    if r["task_id"] in plan.tasks and r["trial"] < plan.trials]
+        instructions = _aggregate(result, finished)
+        result.flops_percent_7b = flops_percent_7b(policy.info.method, policy.info.config, result.kept_stage1,
+                                                   result.kept_stage2, depth, instructions)
+        results.append(result)
+    return Ablation(study, plan.suite, base.info.model_id, depth, plan.step_cap, plan.trials, plan.tasks, results)
+
+
+def measure_latency(ablation: Ablation, *, config: str = "full", device: str = "cpu", dtype: str | None = None,
+                    repeats: int = 3, warmup: int = 1, native_bf16: bool | None = None,
+                    log: Callable[[str], None] | None = None) -> None:
+    """Time every row at the 7B shape (or the labelled fallback), interleaved with the full
+    model in the same run; fills each row's ``latency``."""
+    import torch
+
+    from team_vla.bench import harness
+    from team_vla.bench.hardware import plan_model
+
+    mplan = plan_model(config, device, dtype, native_bf16=native_bf16)
+    model = harness.build_model(mplan)
+    depth = model.config.text.num_hidden_layers
+    specs: dict[str, Any] = {"full": None}
+    for res in ablation.results:
+        if res.row.config is not None:
+            specs[res.row.key] = res.row.config
+    specs = harness.fit_specs(specs, depth)
+    frames, proprio = harness.make_inputs(0)
+    timer = harness.make_timer(torch.device(device))
+    samples = harness.interleaved(
+        model, specs, repeats, warmup, frames, proprio, timer,
+        on_round=(lambda i, n: log(f"latency round {i}/{n} done")) if log else None,
+    )
+    full = samples["full"]
+    for res in ablation.results:
+        s = samples["full" if res.row.config is None else res.row.key]
+        st = s.stats
+        after1 = sum(st.visual_after_stage1[0]) if st.visual_after_stage1 else st.visual_in[0]
+        after2 = st.visual_after_stage2[0] if st.visual_after_stage2 else after1
+        res.latency = {
+            "predict_action_ms_median": statistics.median(s.total),
+            "predict_action_ms_samples": s.total,
+            "speedup_predict_action": harness.paired_ratio(full.total, s.total),
+            "speedup_backbone": harness.paired_ratio(full.backbone, s.backbone),
+            "kept_stage1": after1,
+            "kept_stage2": after2,
+        }
+    ablation.latency_model = mplan.label
+    ablation.latency_note = (f"{mplan.label}: {mplan.reason}; {repeats} timed rounds after {warmup} warm-up, "
+                             f"interleaved, timer {timer.kind}; speed-up = median over rounds of full / row")
+
+
+# ---------------------------------------------------------------------- output
+HEADER = ("row", "configuration", "kept stage 1", "kept after merge", "FLOPs % @7B", "success (episodes)")
+
+
+def _fmt(x: float | None, spec: str = ".1f") -> str | None:
+    return None if x is None else format(x, spec)
+
+
+def table_rows(ablation: Ablation) -> tuple[list[str], list[list[Any]]]:
+    header = list(HEADER)
+    with_latency = any(r.latency for r in ablation.results)
+    if with_latency:
+        header += ["speed-up @7B", "7B kept s1 / s2"]
+    header += ["paper SR / latency / kept"]
+    out = []
+    for r in ablation.results:
+        cells: list[Any] = [r.row.key, r.row.label, _fmt(r.kept_stage1), _fmt(r.kept_stage2),
+                            _fmt(r.flops_percent_7b), r.success_text]
+        if with_latency:
+            lat = r.latency or {}
+            cells += [f"{lat['speedup_predict_action']:.2f}x" if lat else None,
+                      f"{lat['kept_stage1']} / {lat['kept_stage2']}" if lat else None]
+        cells.append(r.row.paper.text())
+        out.append(cells)
+    return header, out
+
+
+def success_note(ablation: Ablation) -> str:
+    n = ablation.trials * len(ablation.tasks)
+    what = (f"random-weight model ({ablation.model_id}): its success rate says nothing about the method"
+            if ablation.model_id.startswith("random:") else f"model {ablation.model_id}")
+    return (f"success: {what}; {n} episode(s) per row (tasks {','.join(map(str, ablation.tasks))}, "
+            f"{ablation.trials} trial(s) each), capped at {ablation.max_steps} policy steps")
+
+
+def write_outputs(ablation: Ablation, out: Path, command: str) -> dict[str, str]:
+    from team_vla.bench.output import markdown_table, out_dir, scatter_plot, write_csv, write_json
+
+    out = out_dir(out)
+    stem = f"ablate_{ablation.study}_{ablation.suite}"
+    header, rows = table_rows(ablation)
+    notes = [
+        f"command: `{command}`",
+        f"model: {ablation.model_id} ({ablation.depth} layers); {success_note(ablation)}.",
+        "kept tokens: visual tokens after stage 1 / after the merge, means over the run's own queries (from the store).",
+        "FLOPs % @7B: what those kept counts cost on the real 7B OpenVLA-OFT (vision towers and TEAM's own matmuls "
+        "included), from the per-layer trace at the 7B shape.",
+    ]
+    if ablation.latency_note:
+        notes.append("speed-up @7B: `predict_action`, " + ablation.latency_note + "; the 7B random model keeps its own "
+                     "tokens (its random anchors), listed as '7B kept s1 / s2'.")
+    notes.append("paper: the paper's own figures for the row (A100 latency; '-' where it prints none).")
+    md = [f"# ablation `{ablation.study}` on {ablation.suite}", "", markdown_table(header, rows)]
+    md += [f"- {n}" for n in notes]
+    files = {"markdown": str(out / f"{stem}.md"), "csv": str(out / f"{stem}.csv"), "json": str(out / f"{stem}.json"),
+             "plot": str(out / f"{stem}.png")}
+    Path(files["markdown"]).write_text("\n".join(md) + "\n")
+    write_csv(Path(files["csv"]), header, rows)
+    payload = {
+        "study": ablation.study, "suite": ablation.suite, "model_id": ablation.model_id, "depth": ablation.depth,
+        "max_steps": ablation.max_steps, "trials": ablation.trials, "tasks": list(ablation.tasks), "command": command,
+        "success_note": success_note(ablation), "latency_model": ablation.latency_model,
+        "latency_note": ablation.latency_note,
+        "rows": [
+            {"key": r.row.key, "label": r.row.label, "method": r.row.method, "run_key": r.run_key,
+             "config": None if r.row.config is None else r.row.config.to_dict(), "episodes": r.episodes,
+             "successes": r.successes, "errors": r.errors, "ran": r.ran, "skipped": r.skipped,
+             "kept_stage1": r.kept_stage1, "kept_stage2": r.kept_stage2, "flops_percent_7b": r.flops_percent_7b,
+             "latency": r.latency, "paper": dataclasses.asdict(r.row.paper)}
+            for r in ablation.results
+        ],
+    }
+    write_json(Path(files["json"]), payload)
+    plotted = [r for r in ablation.results if r.kept_stage2 is not None]
+    use_latency = all(r.latency for r in plotted) and bool(plotted)
+    ys = [r.latency["speedup_predict_action"] if use_latency else r.flops_percent_7b for r in plotted]
+    pts = [(r, y) for r, y in zip(plotted, ys, strict=True) if y is not None]
+    scatter_plot(
+        Path(files["plot"]), [r.kept_stage2 for r, _ in pts], [y for _, y in pts],
+        [f"{r.row.key} (SR {r.successes}/{r.episodes})" for r, _ in pts],
+        f"ablation {ablation.study} on {ablation.suite}: {ablation.model_id}\n"
+        f"{ablation.trials * len(ablation.tasks)} episode(s) per row, capped at {ablation.max_steps} steps"
+        + (" (random weights: SR is no result)" if ablation.model_id.startswith("random:") else ""),
+        "visual tokens after the merge (mean over the run's queries)",
+        "speed-up of predict_action @7B (x)" if use_latency else "FLOPs % of the full model @7B",
+    )
+    return files
+
+
+# ---------------------------------------------------------------------- command line
+def command_line(args: argparse.Namespace) -> str:
+    """The ``team-vla ablate`` command that reproduces this run (for the written tables)."""
+    parts = ["team-vla", "ablate", "--study", args.study, "--suite", args.suite]
+    parts += ["--checkpoint", args.checkpoint] if args.checkpoint else ["--random-model", args.random_model]
+    for flag, value in (("--layers", args.layers), ("--tasks", args.tasks), ("--trials", args.trials),
+                        ("--max-steps", args.max_steps), ("--db", args.db)):
+        if value is not None:
+            parts += [flag, str(value)]
+    if args.latency:
+        parts += ["--latency", "--latency-config", args.latency_config, "--repeats", str(args.repeats),
+                  "--warmup", str(args.warmup)]
+    return " ".join(shlex.quote(p) for p in parts + ["--out", str(args.out)])
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "ablate",
+        help="the paper's ablation tables (components, layer, tau, budget) as runnable, resumable studies",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("--study", required=True, help=f"one of {', '.join(STUDIES)}")
+    p.add_argument("--suite", required=True, help="LIBERO suite (tau and budget: one with a TEAM preset)")
+    model = p.add_mutually_exclusive_group(required=True)
+    model.add_argument("--checkpoint", metavar="DIR", help="folder of an OpenVLA-OFT LIBERO checkpoint")
+    model.add_argument("--random-model", metavar="NAME", help="random weights: 'tiny'")
+    p.add_argument("--layers", type=int, default=None,
+                   help=f"random model's backbone depth (default {RANDOM_ABLATION_LAYERS}, the 7B's)")
+    p.add_argument("--tasks", default="all", help="task ids: 'all' (default), '0,3', '2-5'")
+    p.add_argument("--trials", type=int, default=50, help="trials per task, 1..50")
+    p.add_argument("--max-steps", type=int, default=None, help="cap on policy steps per episode (smoke runs)")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--db", default="team-vla-results.sqlite", help="SQLite results file (shared with eval)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--dtype", default=None, help="the evaluated model's dtype (as eval)")
+    p.add_argument("--latency", action="store_true", help="also time every row at the 7B shape on this machine")
+    p.add_argument("--latency-config", default="full", help="'full' (7B shape, default) or 'tiny' (smoke run)")
+    p.add_argument("--repeats", type=int, default=3, help="--latency: timed rounds (default 3)")
+    p.add_argument("--warmup", type=int, default=1, help="--latency: untimed rounds first (default 1)")
+    p.add_argument("--out", required=True, help="folder for the markdown, CSV, JSON and plot")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_ablate)
+
+
+def cmd_ablate(args: argparse.Namespace) -> int:
+    import team_vla
+    from team_vla import cli
+    from team_vla.bench.output import out_dir
+    from team_vla.eval.protocol import NUM_INIT_STATES, SUITES
+    from team_vla.eval.runner import EvalPlan
+    from team_vla.eval.store import ResultStore
+
+    if args.study not in STUDIES:
+        raise cli.CliError(f"--study {args.study!r}: expected one of {', '.join(STUDIES)}")
+    if args.suite not in SUITES:
+        raise cli.CliError(f"--suite {args.suite!r}: unknown suite; expected one of {', '.join(SUITES)}")
+    if args.random_model is not None and args.random_model != "tiny":
+        raise cli.CliError(f"--random-model {args.random_model!r}: expected tiny")
+    if args.layers is not None:
+        if args.random_model is None:
+            raise cli.CliError("--layers only applies to --random-model")
+        cli._int_in("--layers", args.layers, 1, 64)
+    if args.checkpoint is not None and not Path(args.checkpoint).expanduser().is_dir():
+        raise cli.CliError(f"--checkpoint {args.checkpoint}: folder not found")
+    if args.latency_config not in ("full", "tiny"):
+        raise cli.CliError(f"--latency-config {args.latency_config!r}: expected full or tiny")
+    spec = SUITES[args.suite]
+    if args.max_steps is not None:
+        cli._int_in("--max-steps", args.max_steps, 1, spec.max_steps)
+    cli._int_in("--repeats", args.repeats, 1, 1000)
+    cli._int_in("--warmup", args.warmup, 0, 1000)
+    cli._check_device(args.device)
+    study_rows(args.study, args.suite)  # a suite without a preset fails here, before anything loads
+    plan = EvalPlan(suite=args.suite, tasks=cli.parse_tasks(args.tasks, spec.num_tasks),
+                    trials=cli._int_in("--trials", args.trials, 1, NUM_INIT_STATES), max_steps=args.max_steps,
+                    seed=cli._int_in("--seed", args.seed, 0, 2**31 - 1))
+    out = out_dir(args.out)
+    store = ResultStore(args.db)
+    try:
+        ablation = run_ablation(args.study, plan, store, checkpoint=args.checkpoint, random_model=args.random_model,
+                                layers=args.layers, device=args.device, dtype=args.dtype,
+                                version=team_vla.__version__, progress=not args.no_progress, log=cli._log)
+    finally:
+        store.close()
+    if args.latency:
+        measure_latency(ablation, config=args.latency_config, device=args.device, repeats=args.repeats,
+                        warmup=args.warmup, log=cli._log)
+    command = command_line(args)
+    ablation.files = write_outputs(ablation, out, command)
+    header, rows = table_rows(ablation)
+    from team_vla.bench.output import markdown_table
+
+    print(markdown_table(header, rows), end="")
+    print(f"({success_note(ablation)})")
+    print("wrote " + ", ".join(ablation.files.values()))
+    print(json.dumps({"ran": sum(r.ran for r in ablation.results), "skipped": sum(r.skipped for r in ablation.results)}))
+    return 0

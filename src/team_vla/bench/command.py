@@ -1,0 +1,261 @@
+"""``team-vla bench``: the full model, each TEAM preset and each method, measured side by side.
+
+One model instance (random weights: the speed is real, the values are not), the
+compressor switched per configuration, interleaved rounds after warm-up (CUDA events on a
+GPU), the full model as the same-run baseline. Per configuration: ``predict_action``
+latency (median, p90), speed-up (median over rounds of the paired ratio full / config,
+end to end and backbone), FLOPs % of the full model at the real 7B shape (from the
+per-layer trace; vision towers and TEAM's own matmuls included), the method's own timed
+work, and the visual tokens entering each layer. Machine, dtype, threads and versions are
+recorded. Writes ``bench.md``, ``bench.json`` and ``figure5_final_tokens.png`` (the paper's
+Figure 5: final visual tokens per method). On a CPU without native bfloat16 it runs the
+labelled fallback (:mod:`team_vla.bench.hardware`) instead of hours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import torch
+
+from team_vla.bench import harness
+from team_vla.bench.hardware import ModelPlan, has_native_bf16, plan_model
+
+FIGURE5 = "figure5_final_tokens.png"
+
+
+def select_specs(methods: Sequence[str] | None) -> dict[str, Any]:
+    """``{"full": None, name: options}`` for ``methods`` ('team' = the paper budget and the
+    four presets; a peer = its published default); None or empty = everything."""
+    from team_vla.compress.api import make_options, registry
+
+    known = ("team", *harness.PEERS)
+    wanted = list(methods or known)
+    bad = [m for m in wanted if m not in known]
+    if bad:
+        raise ValueError(f"--methods: unknown method {bad[0]!r}; expected names from {', '.join(known)}")
+    assert set(harness.PEERS) <= set(registry())
+    specs: dict[str, Any] = {"full": None}
+    if "team" in wanted:
+        specs.update({k: v for k, v in harness.team_configs().items() if v is not None})
+    for m in harness.PEERS:
+        if m in wanted:
+            specs[f"{m}_default"] = make_options(m)
+    return specs
+
+
+def final_visual(stats: Any) -> int:
+    """Visual tokens the method leaves at the end (after its last cut or merge)."""
+    if stats.visual_after_stage2:
+        return int(stats.visual_after_stage2[0])
+    if stats.visual_after_stage1:
+        return int(sum(stats.visual_after_stage1[0]))
+    return int(stats.visual_in[0])
+
+
+def _visual_per_layer(stats: Any) -> list[int]:
+    non_visual = stats.seq_len_per_layer[0][0] - (sum(stats.visual_after_stage1[0]) if stats.visual_after_stage1
+                                                  else stats.visual_in[0])
+    return [max(0, row[0] - non_visual) if row[0] else 0 for row in stats.seq_len_per_layer]
+
+
+def seven_b_flops(specs: dict[str, Any], model: Any, plan: ModelPlan, traces: dict[str, Any]) -> tuple[dict[str, float], str]:
+    """FLOPs % at the 7B shape per config: the timed model's own traces when it is the 7B,
+    else each config's trace on a 32-layer probe (same token geometry), priced at 7B."""
+    from team_vla.bench.projection import SEVEN_B_DEPTH, seven_b_model
+
+    big = seven_b_model()
+    if plan.config == "full" and plan.layers is None:
+        n_instr = harness.instruction_tokens(model)
+        full = harness.method_flops(model, None, traces["full"], n_instr)
+        return {k: 100 * harness.method_flops(model, specs[k], traces[k], n_instr) / full for k in specs}, \
+            "the timed 7B model's own traces"
+    probe = harness.probe_model(SEVEN_B_DEPTH)
+    n_instr = harness.instruction_tokens(probe)
+    out: dict[str, float] = {}
+    full = None
+    for name, spec in specs.items():
+        _, st = harness.run_once(probe, spec, *harness.make_inputs(0))
+        flops = harness.method_flops(big, spec, st, n_instr)
+        full = flops if name == "full" else full
+        out[name] = 100 * flops / full
+    return out, "each configuration's trace on a 32-layer tiny-width probe (the timed model is not the 7B)"
+
+
+def environment(plan: ModelPlan, timer: Any, native: bool) -> dict[str, Any]:
+    """What the numbers were measured on (timing.environment plus versions and the model plan)."""
+    import numpy
+
+    import team_vla
+    from team_vla.bench.timing import environment as timing_environment
+
+    env = timing_environment()
+    env.update({
+        "team_vla": team_vla.__version__, "numpy": numpy.__version__, "platform": platform.platform(),
+        "native_bf16_cpu": native, "model": plan.label, "model_reason": plan.reason, "fallback": plan.fallback,
+        "timer": timer.kind, "cpu_count": os.cpu_count(),
+    })
+    return env
+
+
+def run_bench(
+    *,
+    config: str = "full",
+    device: str = "cpu",
+    dtype: str | None = None,
+    methods: Sequence[str] | None = None,
+    repeats: int = 5,
+    warmup: int = 1,
+    native_bf16: bool | None = None,
+    fallback_layers: int | None = None,
+    timer: Any | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Measure everything; the JSON-ready result."""
+    native = has_native_bf16() if native_bf16 is None else native_bf16
+    kwargs = {} if fallback_layers is None else {"fallback_layers": fallback_layers}
+    plan = plan_model(config, device, dtype, native_bf16=native, **kwargs)
+    if log:
+        log(f"model: {plan.label} ({plan.reason})")
+    specs = select_specs(methods)
+    t0 = time.perf_counter()
+    model = harness.build_model(plan)
+    depth = model.config.text.num_hidden_layers
+    build_s = time.perf_counter() - t0
+    timed_specs = harness.fit_specs(specs, depth)
+    frames, proprio = harness.make_inputs(0)
+    timer = timer or harness.make_timer(torch.device(device))
+    samples = harness.interleaved(
+        model, timed_specs, repeats, warmup, frames, proprio, timer,
+        on_round=(lambda i, n: log(f"round {i}/{n} done")) if log else None,
+    )
+    flops, flops_source = seven_b_flops(timed_specs if plan.layers is None and config == "full" else specs, model,
+                                        plan, {k: s.stats for k, s in samples.items()})
+    full = samples["full"]
+    full_median = statistics.median(full.total)
+    rows = []
+    for name, spec in timed_specs.items():
+        s = samples[name]
+        own = statistics.median(s.own)
+        rows.append({
+            "config": name,
+            "method": "none" if spec is None else ("team" if name.startswith(("paper_budget", "preset")) else
+                                                   name.rsplit("_", 1)[0]),
+            "options": None if spec is None else spec.to_dict(),
+            "predict_action_ms": {"median": statistics.median(s.total), "p90": harness.p90(s.total), "samples": s.total},
+            "backbone_ms": {"median": statistics.median(s.backbone), "samples": s.backbone},
+            "speedup_predict_action": harness.paired_ratio(full.total, s.total),
+            "speedup_backbone": harness.paired_ratio(full.backbone, s.backbone),
+            "flops_percent_7b": flops[name],
+            "own_ms": {"median": own, "samples": s.own},
+            "own_percent_of_full_forward": 100 * own / full_median,
+            "visual_tokens_per_layer": _visual_per_layer(s.stats),
+            "final_visual_tokens": final_visual(s.stats),
+        })
+    return {
+        "benchmark": "team-vla bench", "config": config, "layers": depth, "dtype": plan.dtype, "device": device,
+        "repeats": repeats, "warmup": warmup, "instruction": harness.INSTRUCTION, "build_s": build_s,
+        "flops_source": flops_source, "rows": rows, "env": environment(plan, timer, native),
+    }
+
+
+def markdown(result: dict[str, Any], command: str) -> str:
+    from team_vla.bench.output import markdown_table
+
+    env = result["env"]
+    header = ("config", "visual tokens entering the layers", "final visual", "FLOPs % @7B", "latency median ms",
+              "p90 ms", "speed-up predict_action", "speed-up backbone", "own work ms (% of full)")
+    rows = [
+        (r["config"], harness.run_lengths(r["visual_tokens_per_layer"]), r["final_visual_tokens"],
+         f"{r['flops_percent_7b']:.1f}", f"{r['predict_action_ms']['median']:.1f}", f"{r['predict_action_ms']['p90']:.1f}",
+         f"{r['speedup_predict_action']:.2f}x", f"{r['speedup_backbone']:.2f}x",
+         f"{r['own_ms']['median']:.1f} ({r['own_percent_of_full_forward']:.2f} %)")
+        for r in result["rows"]
+    ]
+    lines = [
+        "# team-vla bench", "", f"command: `{command}`", "",
+        f"- model: {env['model']} ({env['model_reason']}); random weights, batch 1; built in {result['build_s']:.0f} s",
+        f"- device: {result['device']} ({env.get('cuda') or env.get('processor') or env.get('machine')}), "
+        f"threads {env['threads']}, cpu_count {env['cpu_count']}, native bf16 CPU: {env['native_bf16_cpu']}",
+        f"- versions: team-vla {env['team_vla']}, torch {env['torch']}, numpy {env['numpy']}, python {env['python']}; "
+        f"{env['platform']}; measured {env['time']}",
+        f"- timing: {result['repeats']} timed rounds after {result['warmup']} warm-up, interleaved on one model "
+        f"instance, timer {env['timer']}; speed-up = median over rounds of full / config in the same round",
+        f"- FLOPs % @7B: {result['flops_source']}; vision towers and TEAM's own matmuls included",
+        "- own work: the method's timed selection / scoring / merging (TEAM: stage 1 + stage 2)",
+        "", markdown_table(header, rows), f"Figure 5 (final visual tokens per method): `{FIGURE5}`",
+    ]
+    if env["fallback"]:
+        lines.insert(4, f"- **FALLBACK**: {env['model_reason']}. Latencies and speed-ups are of this truncated "
+                        "model, not of the 7B.")
+    return "\n".join(lines) + "\n"
+
+
+def write_bench(result: dict[str, Any], out: Path, command: str) -> dict[str, str]:
+    from team_vla.bench.output import bar_plot, write_json
+
+    files = {"markdown": str(out / "bench.md"), "json": str(out / "bench.json"), "figure5": str(out / FIGURE5)}
+    result = {**result, "command": command}
+    write_json(Path(files["json"]), result)
+    Path(files["markdown"]).write_text(markdown(result, command))
+    rows = result["rows"]
+    full = next(r["final_visual_tokens"] for r in rows if r["config"] == "full")
+    bar_plot(Path(files["figure5"]), [r["config"] for r in rows], [r["final_visual_tokens"] for r in rows],
+             f"Final visual tokens per method ({result['env']['model']}, random weights)", "visual tokens at the end",
+             reference=full, reference_label=f"full model: {full}")
+    return files
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("bench", help="latency, speed-up, FLOPs % and own cost of every method, side by side",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("--methods", default=None, help="comma list from team,random,uniform,fastv,sparsevlm,efficientvla,tome "
+                   "(default: all; 'team' = the paper budget and the four presets)")
+    p.add_argument("--config", default="full", help="full (7B shape, default) or tiny")
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N")
+    p.add_argument("--dtype", default=None, help="bfloat16 (full default), float32 (tiny default), float16")
+    p.add_argument("--repeats", type=int, default=5, help="timed rounds (default 5)")
+    p.add_argument("--warmup", type=int, default=1, help="untimed rounds first (default 1)")
+    p.add_argument("--fallback-layers", type=int, default=None, help="decoder layers of the no-bf16 CPU fallback (4)")
+    p.add_argument("--out", required=True, help="folder for bench.md, bench.json and the Figure 5 PNG")
+    p.set_defaults(func=cmd_bench)
+
+
+def command_line(args: argparse.Namespace) -> str:
+    parts = ["team-vla", "bench", "--config", args.config, "--device", args.device]
+    for flag, value in (("--methods", args.methods), ("--dtype", args.dtype), ("--repeats", args.repeats),
+                        ("--warmup", args.warmup), ("--fallback-layers", args.fallback_layers)):
+        if value is not None:
+            parts += [flag, str(value)]
+    return " ".join(parts + ["--out", str(args.out)])
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from team_vla import cli
+    from team_vla.bench.output import out_dir
+
+    if args.config not in ("full", "tiny"):
+        raise cli.CliError(f"--config {args.config!r}: expected full or tiny")
+    if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
+        raise cli.CliError(f"--dtype {args.dtype!r}: expected bfloat16, float32 or float16")
+    cli._int_in("--repeats", args.repeats, 1, 1000)
+    cli._int_in("--warmup", args.warmup, 0, 1000)
+    if args.fallback_layers is not None:
+        cli._int_in("--fallback-layers", args.fallback_layers, 1, 32)
+    cli._check_device(args.device)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
+    select_specs(methods)  # bad names fail before the model is built
+    out = out_dir(args.out)
+    result = run_bench(config=args.config, device=args.device, dtype=args.dtype, methods=methods, repeats=args.repeats,
+                       warmup=args.warmup, fallback_layers=args.fallback_layers, log=cli._log)
+    files = write_bench(result, out, command_line(args))
+    print(Path(files["markdown"]).read_text(), end="")
+    print("wrote " + ", ".join(files.values()), file=sys.stderr)
+    return 0

@@ -1,0 +1,139 @@
+"""What a run's kept tokens would cost on the real 7B OpenVLA-OFT: FLOPs % of the full model.
+
+A tiny random-weight run (the quickstart, the ablation tables) measures how many visual
+tokens a method keeps on its own queries; its latency says nothing about the 7B model
+(the towers dominate a tiny model). This module prices those kept counts at the real 7B
+shape: the method's per-layer token schedule, rebuilt from the two counts a run stores
+(visual tokens entering layer 0, and after the method's mid-backbone cut) and the layer
+where the cut happens (its options, moved from the run's depth to 32 layers), through
+:func:`team_vla.bench.flops.trace_flops` on a meta-device 7B (vision towers included,
+TEAM's own matmuls included).
+
+Methods whose schedule the two counts do not determine (SparseVLM's several pruning
+points, ToMe's per-layer merges) get ``None``: no number rather than a wrong one.
+Prompt length: the word-level synthetic tokenizer's count of the run's instructions
+(the real Llama tokenizer gives a few more tokens; it moves the % by well under 1 point).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Sequence
+
+from team_vla.bench.flops import team_method_flops, trace_flops
+
+#: decoder layers of the 7B backbone the published layer indices refer to
+SEVEN_B_DEPTH = 32
+#: methods whose stage 2 is one cut before a layer: option naming that layer, offset
+_CUT_LAYER: dict[str, tuple[str, int]] = {"team": ("merge_layer", 0), "fastv": ("score_layer", 1),
+                                         "efficientvla": ("score_layer", 1)}
+_STAGE1_ONLY = ("none", "random", "uniform")
+
+
+@functools.lru_cache(maxsize=1)
+def seven_b_model() -> Any:
+    """OpenVLA-OFT at the 7B shape on the meta device (no memory, no weights)."""
+    from team_vla.bench.flops import oft_meta_model
+    from team_vla.models.openvla_oft import OFTConfig
+
+    return oft_meta_model(OFTConfig.full_size())
+
+
+@functools.lru_cache(maxsize=256)
+def prompt_tokens(instruction: str) -> tuple[int, int]:
+    """(prompt tokens after BOS, instruction tokens) of an instruction (synthetic tokenizer)."""
+    tok = _processor().tokenize(instruction)
+    return len(tok.input_ids) - 1, int(sum(tok.instruction_mask))
+
+
+@functools.lru_cache(maxsize=1)
+def _processor() -> Any:
+    from team_vla.models.openvla_oft.processor import OFTProcessor
+
+    return OFTProcessor.synthetic()
+
+
+def _to_7b(layer: int, run_depth: int) -> int:
+    return layer if run_depth == SEVEN_B_DEPTH else round(layer * SEVEN_B_DEPTH / run_depth)
+
+
+def visual_schedule(
+    method: str, config: dict[str, Any], kept_stage1: float, kept_stage2: float, run_depth: int
+) -> list[float] | None:
+    """Visual tokens entering each of the 7B's 32 layers, or None if the two counts do not
+    determine the method's schedule. ``config`` is the run's stored options (at ``run_depth``)."""
+    if run_depth < 1:
+        raise ValueError(f"run_depth must be >= 1, got {run_depth}")
+    if method in _STAGE1_ONLY:
+        return [kept_stage1] * SEVEN_B_DEPTH
+    if method not in _CUT_LAYER:
+        return None
+    option, offset = _CUT_LAYER[method]
+    if method == "team" and config.get("merge_budget") is None:
+        return [kept_stage1] * SEVEN_B_DEPTH
+    cut = min(SEVEN_B_DEPTH - 1, _to_7b(int(config[option]), run_depth) + offset)
+    out = [kept_stage1 if i < cut else kept_stage2 for i in range(SEVEN_B_DEPTH)]
+    for skipped in config.get("skip_layers") or ():
+        out[min(SEVEN_B_DEPTH - 1, _to_7b(int(skipped), run_depth))] = -1  # a skipped layer costs nothing
+    return out
+
+
+def flops_percent_7b(
+    method: str,
+    config: dict[str, Any],
+    kept_stage1: float | None,
+    kept_stage2: float | None,
+    run_depth: int,
+    instructions: Sequence[str],
+) -> float | None:
+    """FLOPs % of the full 7B model that the kept counts cost (mean over ``instructions``)."""
+    if kept_stage1 is None or not instructions:
+        return None
+    kept_stage2 = kept_stage1 if kept_stage2 is None else kept_stage2
+    schedule = visual_schedule(method, config, kept_stage1, kept_stage2, run_depth)
+    if schedule is None:
+        return None
+    model = seven_b_model()
+    cfg = model.config
+    visual = cfg.num_images * model.vision_backbone.patches_per_image
+    hidden = cfg.text.hidden_size
+    actions = cfg.chunk * cfg.action_dim
+    shares = []
+    for instruction in instructions:
+        prompt, instr = prompt_tokens(instruction)
+        non_visual = 1 + 1 + prompt + actions + 1  # BOS, proprio, prompt after BOS, actions, stop
+        full = trace_flops(model, [non_visual + visual] * SEVEN_B_DEPTH).total
+        lengths = [0 if v < 0 else int(round(non_visual + v)) for v in schedule]
+        flops = trace_flops(model, lengths)
+        if method == "team":
+            budget = config.get("merge_budget")
+            flops.method = team_method_flops(instr, visual, int(round(kept_stage1)), budget, instr + actions, hidden)
+        shares.append(100.0 * flops.total / full)
+    return sum(shares) / len(shares)
+
+
+def run_depth_of(model_id: str) -> int | None:
+    """Backbone depth of a stored run's OpenVLA-OFT model, or None if it is not one.
+
+    ``random:tiny:seed=S`` is the tiny preset (2 layers) unless it carries ``:layers=N``;
+    a checkpoint folder is the 7B (32); pi0 runs (``[openpi-libero]``) are another model.
+    """
+    if "[openpi-libero]" in model_id or model_id.startswith("random:pi0"):
+        return None
+    if model_id.startswith("random:"):
+        for part in model_id.split("[")[0].split(":"):
+            if part.startswith("layers="):
+                return int(part.split("=", 1)[1])
+        from team_vla.models.openvla_oft import OFTConfig
+
+        return OFTConfig.tiny().text.num_hidden_layers
+    return SEVEN_B_DEPTH
+
+
+def run_flops_percent(method: str, config: dict[str, Any], model_id: str, kept_stage1: float | None,
+                      kept_stage2: float | None, instructions: Sequence[str]) -> float | None:
+    """FLOPs % at the 7B shape of a stored run (``team-vla report``); None where it does not apply."""
+    depth = run_depth_of(model_id)
+    if depth is None:
+        return None
+    return flops_percent_7b(method, config, kept_stage1, kept_stage2, depth, instructions)
