@@ -23,51 +23,22 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 from typing import Any, Sequence
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from team_speedup import INSTRUCTION, configs as team_configs, make_inputs  # noqa: E402
-
-from team_vla import TeamConfig, compress  # noqa: E402
-from team_vla.bench.flops import team_method_flops, trace_flops  # noqa: E402
-from team_vla.bench.timing import environment, write_json  # noqa: E402
-from team_vla.compress.api import make_options, registry  # noqa: E402
-from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT  # noqa: E402
-
-UNNORM = "libero_spatial_no_noops"
-PEERS = ("random", "uniform", "fastv", "sparsevlm", "efficientvla", "tome")
+from team_vla import TeamConfig, compress
+from team_vla.bench.flops import trace_flops
+from team_vla.bench.harness import INSTRUCTION, PEERS, make_inputs, method_flops, run_lengths, run_once, team_configs
+from team_vla.bench.timing import environment, write_json
+from team_vla.compress.api import make_options, registry
+from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
 
 
 def knob(method: str) -> str:
     return "r" if method == "tome" else "keep"
-
-
-def run_once(model: OpenVLAOFT, spec: Any, frames: Any, proprio: Any) -> tuple[float, Any]:
-    compress(model, spec)
-    device = model.device
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    t = time.perf_counter()
-    model.predict_action(frames, INSTRUCTION, proprio, unnorm_key=UNNORM)
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    return (time.perf_counter() - t) * 1e3, model.last_stats
-
-
-def method_flops(model: OpenVLAOFT, spec: Any, stats: Any, n_instr: int) -> float:
-    """Total FLOPs of a traced forward; TEAM's own matmuls added (team_method_flops)."""
-    flops = trace_flops(model, stats.seq_len_per_layer)
-    if isinstance(spec, TeamConfig):
-        kept = sum(stats.visual_after_stage1[0]) if stats.visual_after_stage1 else stats.visual_in[0]
-        flops.method = team_method_flops(n_instr, stats.visual_in[0], kept, spec.merge_budget, n_instr + 56,
-                                         model.config.text.hidden_size)
-    return flops.total
 
 
 def matched_budget(method: str, default: Any, probe: OpenVLAOFT, model: OpenVLAOFT, target: float, full: float,
@@ -94,18 +65,6 @@ def matched_budget(method: str, default: Any, probe: OpenVLAOFT, model: OpenVLAO
             lo = mid
     best = min((lo, hi), key=lambda v: abs(frac(v) - target))
     return best, frac(best)
-
-
-def run_lengths(values: Sequence[int]) -> str:
-    """[512, 512, 256] -> '512x2 256x1'."""
-    out: list[str] = []
-    for v in values:
-        if out and out[-1].split("x")[0] == str(v):
-            n = int(out[-1].split("x")[1]) + 1
-            out[-1] = f"{v}x{n}"
-        else:
-            out.append(f"{v}x1")
-    return " ".join(out)
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:

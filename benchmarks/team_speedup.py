@@ -20,38 +20,16 @@ import statistics
 import time
 from typing import Any
 
-import numpy as np
 import torch
 
 from team_vla import TeamConfig, compress
 from team_vla.bench.flops import oft_analytic_flops, team_method_flops
+from team_vla.bench.harness import INSTRUCTION, make_inputs, team_configs
 from team_vla.bench.timing import environment, write_json
 from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
 
-INSTRUCTION = "put both the alphabet soup and the tomato sauce in the basket"
-
-
-def configs(paper_kept: int, paper_m: int) -> dict[str, TeamConfig | None]:
-    """The full model, the paper-like token budget, and the four presets."""
-    out: dict[str, TeamConfig | None] = {"full": None}
-    # Random weights give random anchors, so the paper's average token count (196 kept after
-    # stage 1 at tau = 1, M = 80) is reproduced exactly with context sampling alone.
-    out[f"paper_budget_{paper_kept}_M{paper_m}"] = TeamConfig(
-        context_ratio=paper_kept / 512, use_anchors=False, merge_budget=paper_m
-    )
-    for name in TeamConfig.preset_names():
-        out[f"preset_{name}"] = TeamConfig.preset(name)
-    return out
-
-
-def make_inputs(seed: int) -> tuple[list[np.ndarray], np.ndarray]:
-    rng = np.random.default_rng(seed)
-    # Smooth synthetic frames (JPEG and the resize see realistic, not white-noise, content).
-    base = rng.integers(0, 256, size=(2, 16, 16, 3), dtype=np.uint8)
-    frames = [np.kron(b, np.ones((16, 16, 1), dtype=np.uint8)) for b in base]
-    proprio = rng.uniform(-0.5, 0.5, size=8)
-    return frames, proprio
-
+# shared with methods_speedup.py and `team-vla bench` (team_vla.bench.harness)
+configs = team_configs
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from team_vla.bench.ablate import STUDIES, measure_latency, run_ablation, study_rows, write_outputs
+from team_vla.bench.ablate import STUDIES, run_ablation, study_rows, write_outputs
 from team_vla.config import TeamConfig
 from team_vla.eval.libero_env import TaskInfo
 from team_vla.eval.protocol import AGENT_VIEW_KEY, EEF_POS_KEY, EEF_QUAT_KEY, GRIPPER_QPOS_KEY, WRIST_VIEW_KEY
@@ -145,17 +145,54 @@ def test_ablate_fills_every_row_and_resumes_without_recomputing(tmp_path: Path, 
     _check_png(Path(files["plot"]))
 
 
-def test_latency_measures_every_row_against_the_same_run_full_model(tmp_path: Path, task: TaskInfo) -> None:
-    ablation = _ablate("tau", tmp_path / "a.sqlite", task, [], layers=2)
-    measure_latency(ablation, config="tiny", repeats=1, warmup=0)
-    full = ablation.results[0].latency
+def test_ablate_command_writes_its_files_with_latency(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """The CLI on LIBERO's real task list and initial states (the physics replaced by OneQueryEnv)."""
+    from team_vla import cli
+    from team_vla.eval import libero_env
+
+    monkeypatch.setattr(libero_env, "make_env", lambda task: OneQueryEnv())
+    out, db = tmp_path / "out", tmp_path / "a.sqlite"
+    argv = ["ablate", "--study", "tau", "--suite", "libero_spatial", "--random-model", "tiny", "--layers", "2",
+            "--tasks", "0", "--trials", "1", "--max-steps", "8", "--db", str(db), "--latency", "--latency-config",
+            "tiny", "--repeats", "1", "--warmup", "0", "--out", str(out), "--no-progress"]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert '{"ran": 4, "skipped": 0}' in printed and "speed-up @7B" in printed
+    stem = out / "ablate_tau_libero_spatial"
+    saved = json.loads(stem.with_suffix(".json").read_text())
+    assert [r["key"] for r in saved["rows"]] == ["full", "tau=0", "tau=1", "tau=2"]
+    assert saved["command"].startswith("team-vla ablate --study tau --suite libero_spatial --random-model tiny")
+    full = saved["rows"][0]["latency"]
     assert full["speedup_predict_action"] == 1.0 and full["kept_stage1"] == full["kept_stage2"] == 512
-    for r in ablation.results[1:]:
-        assert r.latency["speedup_predict_action"] > 0 and r.latency["kept_stage2"] <= 80  # libero_10: M = 80
-    assert "tiny (all layers), float32, cpu" in ablation.latency_note
-    files = write_outputs(ablation, tmp_path / "out", "cmd")
-    assert "speed-up @7B" in Path(files["markdown"]).read_text()
-    _check_png(Path(files["plot"]))
+    assert all(r["latency"]["kept_stage2"] <= 50 for r in saved["rows"][1:])  # libero_spatial: M = 50
+    assert "tiny (all layers), float32, cpu" in saved["latency_note"]
+    assert "| tau=1 |" in stem.with_suffix(".md").read_text() and stem.with_suffix(".csv").is_file()
+    _check_png(stem.with_suffix(".png"))
+    assert cli.main(argv[:-1] + ["--no-progress"]) == 0  # rerun: everything from the store
+    assert '{"ran": 0, "skipped": 4}' in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--study", "heads"], "--study 'heads': expected one of components, layer, tau, budget"),
+        (["--study", "tau", "--suite", "libero_90"], "--suite 'libero_90': unknown suite; expected one of"),
+        (["--study", "tau", "--trials", "51"], "--trials 51: expected 1..50"),
+        (["--study", "tau", "--checkpoint", "/nonexistent/ckpt"], "--checkpoint /nonexistent/ckpt: folder not found"),
+        (["--study", "tau", "--layers", "0"], "--layers 0: expected 1..64"),
+        (["--study", "tau", "--latency-config", "big"], "--latency-config 'big': expected full or tiny"),
+    ],
+)
+def test_ablate_bad_input_is_one_line_naming_the_flag(extra: list[str], message: str, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    from team_vla import cli
+
+    argv = ["ablate", "--suite", "libero_10", "--out", str(tmp_path / "o")]
+    if "--checkpoint" not in extra:
+        argv += ["--random-model", "tiny"]
+    assert cli.main(argv + extra) == 2
+    assert message in capsys.readouterr().err
 
 
 def test_layer_rows_that_collapse_on_a_shallow_model_are_refused(tmp_path: Path, task: TaskInfo) -> None:

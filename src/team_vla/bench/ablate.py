@@ -434,6 +434,16 @@ def register(sub: Any) -> None:
 
 
 def cmd_ablate(args: argparse.Namespace) -> int:
+    """Bad input: a ValueError naming the flag (``team-vla: error: ...``, exit 2)."""
+    from team_vla import cli
+
+    try:
+        return _cmd_ablate(args)
+    except cli.CliError as err:  # one error type also under ``python -m team_vla.cli`` (cli imported twice)
+        raise ValueError(str(err)) from None
+
+
+def _cmd_ablate(args: argparse.Namespace) -> int:
     import team_vla
     from team_vla import cli
     from team_vla.bench.output import out_dir
@@ -442,19 +452,19 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     from team_vla.eval.store import ResultStore
 
     if args.study not in STUDIES:
-        raise cli.CliError(f"--study {args.study!r}: expected one of {', '.join(STUDIES)}")
+        raise ValueError(f"--study {args.study!r}: expected one of {', '.join(STUDIES)}")
     if args.suite not in SUITES:
-        raise cli.CliError(f"--suite {args.suite!r}: unknown suite; expected one of {', '.join(SUITES)}")
+        raise ValueError(f"--suite {args.suite!r}: unknown suite; expected one of {', '.join(SUITES)}")
     if args.random_model is not None and args.random_model != "tiny":
-        raise cli.CliError(f"--random-model {args.random_model!r}: expected tiny")
+        raise ValueError(f"--random-model {args.random_model!r}: expected tiny")
     if args.layers is not None:
         if args.random_model is None:
-            raise cli.CliError("--layers only applies to --random-model")
+            raise ValueError("--layers only applies to --random-model")
         cli._int_in("--layers", args.layers, 1, 64)
     if args.checkpoint is not None and not Path(args.checkpoint).expanduser().is_dir():
-        raise cli.CliError(f"--checkpoint {args.checkpoint}: folder not found")
+        raise ValueError(f"--checkpoint {args.checkpoint}: folder not found")
     if args.latency_config not in ("full", "tiny"):
-        raise cli.CliError(f"--latency-config {args.latency_config!r}: expected full or tiny")
+        raise ValueError(f"--latency-config {args.latency_config!r}: expected full or tiny")
     spec = SUITES[args.suite]
     if args.max_steps is not None:
         cli._int_in("--max-steps", args.max_steps, 1, spec.max_steps)

@@ -199,8 +199,9 @@ def markdown(result: dict[str, Any], command: str) -> str:
 
 
 def write_bench(result: dict[str, Any], out: Path, command: str) -> dict[str, str]:
-    from team_vla.bench.output import bar_plot, write_json
+    from team_vla.bench.output import bar_plot, out_dir, write_json
 
+    out = out_dir(out)
     files = {"markdown": str(out / "bench.md"), "json": str(out / "bench.json"), "figure5": str(out / FIGURE5)}
     result = {**result, "command": command}
     write_json(Path(files["json"]), result)
@@ -238,13 +239,23 @@ def command_line(args: argparse.Namespace) -> str:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    """Bad input: a ValueError naming the flag (``team-vla: error: ...``, exit 2)."""
+    from team_vla import cli
+
+    try:
+        return _cmd_bench(args)
+    except cli.CliError as err:  # one error type also under ``python -m team_vla.cli`` (cli imported twice)
+        raise ValueError(str(err)) from None
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
     from team_vla import cli
     from team_vla.bench.output import out_dir
 
     if args.config not in ("full", "tiny"):
-        raise cli.CliError(f"--config {args.config!r}: expected full or tiny")
+        raise ValueError(f"--config {args.config!r}: expected full or tiny")
     if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
-        raise cli.CliError(f"--dtype {args.dtype!r}: expected bfloat16, float32 or float16")
+        raise ValueError(f"--dtype {args.dtype!r}: expected bfloat16, float32 or float16")
     cli._int_in("--repeats", args.repeats, 1, 1000)
     cli._int_in("--warmup", args.warmup, 0, 1000)
     if args.fallback_layers is not None:

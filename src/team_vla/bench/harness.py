@@ -76,7 +76,8 @@ def probe_model(depth: int, seed: int = 0) -> Any:
     from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
 
     tiny = OFTConfig.tiny()
-    return OpenVLAOFT.random(tiny.with_(text=replace(tiny.text, num_hidden_layers=depth)), seed=seed).eval()
+    cfg = tiny.with_(text=replace(tiny.text, num_hidden_layers=depth))
+    return OpenVLAOFT.random(cfg, seed=seed, fast=True).eval()  # pool fill: seconds less, values irrelevant
 
 
 # ---------------------------------------------------------------------- timing one forward
