@@ -143,6 +143,7 @@ def test_schedule_moves_the_cut_layer_to_the_7b_depth() -> None:
     assert visual_schedule("uniform", {"keep": 196}, 196, 196, 2) == [196] * 32
     assert visual_schedule("tome", {"r": 13}, 512, 100, 32) is None  # progressive: no number
     assert visual_schedule("sparsevlm", {}, 512, 100, 32) is None
+    assert visual_schedule("team", {"merge_budget": 80}, 196, 80, 32) is None  # no layer stored: no number
 
 
 def test_projection_equals_the_closed_form_schedule() -> None:

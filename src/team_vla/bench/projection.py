@@ -71,6 +71,8 @@ def visual_schedule(
     option, offset = _CUT_LAYER[method]
     if method == "team" and config.get("merge_budget") is None:
         return [kept_stage1] * SEVEN_B_DEPTH
+    if not isinstance(config.get(option), int):
+        return None  # a stored config without the layer: the cut cannot be placed
     cut = min(SEVEN_B_DEPTH - 1, _to_7b(int(config[option]), run_depth) + offset)
     out = [kept_stage1 if i < cut else kept_stage2 for i in range(SEVEN_B_DEPTH)]
     for skipped in config.get("skip_layers") or ():
