@@ -58,6 +58,9 @@ def test_model_plan_runs_the_7b_natively_or_the_labelled_fallback() -> None:
     gpu = plan_model("full", "cuda", native_bf16=False)
     assert (gpu.dtype, gpu.layers, gpu.fallback) == ("bfloat16", None, False)
     assert plan_model("tiny", "cpu", native_bf16=False).dtype == "float32"
+    cut = plan_model("full", "cpu", native_bf16=True, memory_bytes=24 * 2**30, truncate_layers=4)
+    assert (cut.dtype, cut.layers, cut.fallback) == ("bfloat16", 4, True) and "truncated on request" in cut.reason
+    assert plan_model("full", "cpu", native_bf16=False, memory_bytes=24 * 2**30, truncate_layers=8).layers == 4
     with pytest.raises(ValueError, match="config must be 'full' or 'tiny'"):
         plan_model("huge", "cpu")
 

@@ -259,7 +259,7 @@ def run_ablation(
 
 def measure_latency(ablation: Ablation, *, config: str = "full", device: str = "cpu", dtype: str | None = None,
                     repeats: int = 3, warmup: int = 1, native_bf16: bool | None = None,
-                    log: Callable[[str], None] | None = None) -> None:
+                    truncate_layers: int | None = None, log: Callable[[str], None] | None = None) -> None:
     """Time every row at the 7B shape (or the labelled fallback), interleaved with the full
     model in the same run; fills each row's ``latency``."""
     import torch
@@ -267,7 +267,7 @@ def measure_latency(ablation: Ablation, *, config: str = "full", device: str = "
     from team_vla.bench import harness
     from team_vla.bench.hardware import plan_model
 
-    mplan = plan_model(config, device, dtype, native_bf16=native_bf16)
+    mplan = plan_model(config, device, dtype, native_bf16=native_bf16, truncate_layers=truncate_layers)
     model = harness.build_model(mplan)
     depth = model.config.text.num_hidden_layers
     specs: dict[str, Any] = {"full": None}
@@ -296,8 +296,9 @@ def measure_latency(ablation: Ablation, *, config: str = "full", device: str = "
             "kept_stage2": after2,
         }
     ablation.latency_model = mplan.label
-    ablation.latency_note = (f"{mplan.label}: {mplan.reason}; {repeats} timed rounds after {warmup} warm-up, "
-                             f"interleaved, timer {timer.kind}; speed-up = median over rounds of full / row")
+    ablation.latency_note = (f"{mplan.label}, random weights (speed only): {mplan.reason}; {repeats} timed rounds "
+                             f"after {warmup} warm-up, interleaved, timer {timer.kind}; speed-up = median over rounds "
+                             "of full / row")
 
 
 # ---------------------------------------------------------------------- output
@@ -401,6 +402,8 @@ def command_line(args: argparse.Namespace) -> str:
     if args.latency:
         parts += ["--latency", "--latency-config", args.latency_config, "--repeats", str(args.repeats),
                   "--warmup", str(args.warmup)]
+        if args.latency_layers is not None:
+            parts += ["--latency-layers", str(args.latency_layers)]
     return " ".join(shlex.quote(p) for p in parts + ["--out", str(args.out)])
 
 
@@ -426,6 +429,8 @@ def register(sub: Any) -> None:
     p.add_argument("--dtype", default=None, help="the evaluated model's dtype (as eval)")
     p.add_argument("--latency", action="store_true", help="also time every row at the 7B shape on this machine")
     p.add_argument("--latency-config", default="full", help="'full' (7B shape, default) or 'tiny' (smoke run)")
+    p.add_argument("--latency-layers", type=int, default=None,
+                   help="--latency: time the 7B width with only N decoder layers (labelled truncated; saves time)")
     p.add_argument("--repeats", type=int, default=3, help="--latency: timed rounds (default 3)")
     p.add_argument("--warmup", type=int, default=1, help="--latency: untimed rounds first (default 1)")
     p.add_argument("--out", required=True, help="folder for the markdown, CSV, JSON and plot")
@@ -463,6 +468,10 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
         cli._int_in("--layers", args.layers, 1, 64)
     if args.checkpoint is not None and not Path(args.checkpoint).expanduser().is_dir():
         raise ValueError(f"--checkpoint {args.checkpoint}: folder not found")
+    if args.latency_layers is not None:
+        cli._int_in("--latency-layers", args.latency_layers, 1, 32)
+        if args.latency_config != "full":
+            raise ValueError("--latency-layers applies to --latency-config full")
     if args.latency_config not in ("full", "tiny"):
         raise ValueError(f"--latency-config {args.latency_config!r}: expected full or tiny")
     spec = SUITES[args.suite]
@@ -485,7 +494,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
         store.close()
     if args.latency:
         measure_latency(ablation, config=args.latency_config, device=args.device, repeats=args.repeats,
-                        warmup=args.warmup, log=cli._log)
+                        warmup=args.warmup, truncate_layers=args.latency_layers, log=cli._log)
     command = command_line(args)
     ablation.files = write_outputs(ablation, out, command)
     header, rows = table_rows(ablation)

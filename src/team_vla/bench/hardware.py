@@ -73,9 +73,13 @@ def plan_model(
     native_bf16: bool | None = None,
     memory_bytes: int | None = None,
     fallback_layers: int = FALLBACK_LAYERS,
+    truncate_layers: int | None = None,
 ) -> ModelPlan:
     """Choose the benchmark model: the one asked for, or the labelled fallback on a CPU that
-    cannot run it (no native bf16, or not enough memory for float32 7B)."""
+    cannot run it (no native bf16, or not enough memory for float32 7B).
+
+    ``truncate_layers`` asks for the 7B width with that many decoder layers in the chosen
+    dtype (to save time), labelled as truncated like the fallback."""
     if config not in ("full", "tiny"):
         raise ValueError(f"config must be 'full' or 'tiny', got {config!r}")
     if dtype is not None and dtype not in ("bfloat16", "float32", "float16"):
@@ -83,6 +87,14 @@ def plan_model(
     if fallback_layers < 1:
         raise ValueError(f"fallback_layers must be >= 1, got {fallback_layers}")
     on_cpu = device == "cpu"
+    if truncate_layers is not None:
+        if config != "full" or truncate_layers < 1:
+            raise ValueError(f"truncate_layers applies to config 'full' with >= 1 layers, got {truncate_layers!r}")
+        base = plan_model(config, device, dtype, native_bf16=native_bf16, memory_bytes=memory_bytes,
+                          fallback_layers=fallback_layers)
+        layers = min(truncate_layers, base.layers or truncate_layers)
+        return ModelPlan("full", base.dtype, layers, device, True,
+                         f"truncated on request to {layers} of 32 decoder layers at full width (time); {base.reason}")
     if config == "tiny" or not on_cpu:
         default = "float32" if config == "tiny" else "bfloat16"
         return ModelPlan(config, dtype or default, None, device, False, "as asked")
