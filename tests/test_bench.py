@@ -115,7 +115,7 @@ def test_bench_tiny_writes_report_json_and_figure5(tmp_path: Path) -> None:
     assert env["timer"] == "CUDA events" and env["native_bf16_cpu"] is False and "torch" in env and env["threads"] >= 1
     files = write_bench(result, tmp_path / "out", "team-vla bench --config tiny")
     text = Path(files["markdown"]).read_text()
-    assert "| fastv_default | 512x1 256x1 | 256 | 65.5 |" in text and "32-layer tiny-width probe" in text
+    assert "| fastv_default | 512x4 256x28 | 256 | 65.5 |" in text and "32-layer tiny-width probe" in text
     saved = json.loads(Path(files["json"]).read_text())
     assert saved["command"] == "team-vla bench --config tiny" and len(saved["rows"]) == 2
     _check_png(Path(files["figure5"]))
@@ -131,7 +131,8 @@ def test_gpu_bench_script_runs_its_code_path_on_cpu(tmp_path: Path) -> None:
     assert {"bench.md", "bench.json", "figure5_final_tokens.png", "gpu.txt"} <= {p.name for p in out.iterdir()}
     rows = json.loads((out / "bench.json").read_text())["rows"]
     assert [r["config"] for r in rows] == ["full", "fastv_default"]
-    assert rows[1]["final_visual_tokens"] == 256 and rows[1]["visual_tokens_per_layer"] == [512, 256]
+    assert rows[1]["final_visual_tokens"] == 256 and rows[1]["visual_tokens_per_layer"] == [512] * 4 + [256] * 28
+    assert rows[1]["timed_model_visual_tokens_per_layer"] == [512, 256]  # the 2-layer tiny model that was timed
     _check_png(out / "figure5_final_tokens.png")
 
 

@@ -66,27 +66,32 @@ def _visual_per_layer(stats: Any) -> list[int]:
     return [max(0, row[0] - non_visual) if row[0] else 0 for row in stats.seq_len_per_layer]
 
 
-def seven_b_flops(specs: dict[str, Any], model: Any, plan: ModelPlan, traces: dict[str, Any]) -> tuple[dict[str, float], str]:
-    """FLOPs % at the 7B shape per config: the timed model's own traces when it is the 7B,
-    else each config's trace on a 32-layer probe (same token geometry), priced at 7B."""
+def seven_b_flops(specs: dict[str, Any], model: Any, plan: ModelPlan,
+                  traces: dict[str, Any]) -> tuple[dict[str, float], dict[str, Any], str]:
+    """FLOPs % at the 7B shape per config and the traces they come from: the timed model's
+    own when it is the 7B, else each config's trace on a 32-layer probe (same token
+    geometry, tiny width), priced at the 7B shape."""
     from team_vla.bench.projection import SEVEN_B_DEPTH, seven_b_model
 
     big = seven_b_model()
     if plan.config == "full" and plan.layers is None:
         n_instr = harness.instruction_tokens(model)
         full = harness.method_flops(model, None, traces["full"], n_instr)
-        return {k: 100 * harness.method_flops(model, specs[k], traces[k], n_instr) / full for k in specs}, \
-            "the timed 7B model's own traces"
+        return ({k: 100 * harness.method_flops(model, specs[k], traces[k], n_instr) / full for k in specs}, traces,
+                "the timed 7B model's own traces")
     probe = harness.probe_model(SEVEN_B_DEPTH)
     n_instr = harness.instruction_tokens(probe)
     out: dict[str, float] = {}
+    probe_traces: dict[str, Any] = {}
     full = None
     for name, spec in specs.items():
         _, st = harness.run_once(probe, spec, *harness.make_inputs(0))
         flops = harness.method_flops(big, spec, st, n_instr)
         full = flops if name == "full" else full
         out[name] = 100 * flops / full
-    return out, "each configuration's trace on a 32-layer tiny-width probe (the timed model is not the 7B)"
+        probe_traces[name] = st
+    return out, probe_traces, ("each configuration's trace on a 32-layer tiny-width probe (the timed model is not "
+                               "the 7B); the token columns and Figure 5 come from the same traces")
 
 
 def environment(plan: ModelPlan, timer: Any, native: bool) -> dict[str, Any]:
@@ -115,13 +120,14 @@ def run_bench(
     warmup: int = 1,
     native_bf16: bool | None = None,
     fallback_layers: int | None = None,
+    truncate_layers: int | None = None,
     timer: Any | None = None,
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Measure everything; the JSON-ready result."""
     native = has_native_bf16() if native_bf16 is None else native_bf16
     kwargs = {} if fallback_layers is None else {"fallback_layers": fallback_layers}
-    plan = plan_model(config, device, dtype, native_bf16=native, **kwargs)
+    plan = plan_model(config, device, dtype, native_bf16=native, truncate_layers=truncate_layers, **kwargs)
     if log:
         log(f"model: {plan.label} ({plan.reason})")
     specs = select_specs(methods)
@@ -136,7 +142,7 @@ def run_bench(
         model, timed_specs, repeats, warmup, frames, proprio, timer,
         on_round=(lambda i, n: log(f"round {i}/{n} done")) if log else None,
     )
-    flops, flops_source = seven_b_flops(timed_specs if plan.layers is None and config == "full" else specs, model,
+    flops, token_traces, flops_source = seven_b_flops(timed_specs if plan.layers is None and config == "full" else specs, model,
                                         plan, {k: s.stats for k, s in samples.items()})
     full = samples["full"]
     full_median = statistics.median(full.total)
@@ -156,8 +162,9 @@ def run_bench(
             "flops_percent_7b": flops[name],
             "own_ms": {"median": own, "samples": s.own},
             "own_percent_of_full_forward": 100 * own / full_median,
-            "visual_tokens_per_layer": _visual_per_layer(s.stats),
-            "final_visual_tokens": final_visual(s.stats),
+            "visual_tokens_per_layer": _visual_per_layer(token_traces[name]),
+            "final_visual_tokens": final_visual(token_traces[name]),
+            "timed_model_visual_tokens_per_layer": _visual_per_layer(s.stats),
         })
     return {
         "benchmark": "team-vla bench", "config": config, "layers": depth, "dtype": plan.dtype, "device": device,
@@ -170,7 +177,7 @@ def markdown(result: dict[str, Any], command: str) -> str:
     from team_vla.bench.output import markdown_table
 
     env = result["env"]
-    header = ("config", "visual tokens entering the layers", "final visual", "FLOPs % @7B", "latency median ms",
+    header = ("config", "visual tokens entering the 32 layers", "final visual", "FLOPs % @7B", "latency median ms",
               "p90 ms", "speed-up predict_action", "speed-up backbone", "own work ms (% of full)")
     rows = [
         (r["config"], harness.run_lengths(r["visual_tokens_per_layer"]), r["final_visual_tokens"],
@@ -193,8 +200,9 @@ def markdown(result: dict[str, Any], command: str) -> str:
         "", markdown_table(header, rows), f"Figure 5 (final visual tokens per method): `{FIGURE5}`",
     ]
     if env["fallback"]:
-        lines.insert(4, f"- **FALLBACK**: {env['model_reason']}. Latencies and speed-ups are of this truncated "
-                        "model, not of the 7B.")
+        lines.insert(4, f"- **{'TRUNCATED' if '[TRUNCATED]' in env['model'] else 'FALLBACK'}**: {env['model_reason']}. "
+                        "Latencies and speed-ups are of this truncated model (the vision towers are a larger share "
+                        "of its forward than of the 7B's), not of the 7B; FLOPs % is the 7B's.")
     return "\n".join(lines) + "\n"
 
 
@@ -225,6 +233,8 @@ def register(sub: Any) -> None:
     p.add_argument("--repeats", type=int, default=5, help="timed rounds (default 5)")
     p.add_argument("--warmup", type=int, default=1, help="untimed rounds first (default 1)")
     p.add_argument("--fallback-layers", type=int, default=None, help="decoder layers of the no-bf16 CPU fallback (4)")
+    p.add_argument("--truncate-layers", type=int, default=None,
+                   help="time the 7B width with only N decoder layers (labelled [TRUNCATED]; saves time)")
     p.add_argument("--out", required=True, help="folder for bench.md, bench.json and the Figure 5 PNG")
     p.set_defaults(func=cmd_bench)
 
@@ -232,7 +242,8 @@ def register(sub: Any) -> None:
 def command_line(args: argparse.Namespace) -> str:
     parts = ["team-vla", "bench", "--config", args.config, "--device", args.device]
     for flag, value in (("--methods", args.methods), ("--dtype", args.dtype), ("--repeats", args.repeats),
-                        ("--warmup", args.warmup), ("--fallback-layers", args.fallback_layers)):
+                        ("--warmup", args.warmup), ("--fallback-layers", args.fallback_layers),
+                        ("--truncate-layers", args.truncate_layers)):
         if value is not None:
             parts += [flag, str(value)]
     return " ".join(parts + ["--out", str(args.out)])
@@ -260,12 +271,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     cli._int_in("--warmup", args.warmup, 0, 1000)
     if args.fallback_layers is not None:
         cli._int_in("--fallback-layers", args.fallback_layers, 1, 32)
+    if args.truncate_layers is not None:
+        cli._int_in("--truncate-layers", args.truncate_layers, 1, 32)
+        if args.config != "full":
+            raise ValueError("--truncate-layers applies to --config full")
     cli._check_device(args.device)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
     select_specs(methods)  # bad names fail before the model is built
     out = out_dir(args.out)
     result = run_bench(config=args.config, device=args.device, dtype=args.dtype, methods=methods, repeats=args.repeats,
-                       warmup=args.warmup, fallback_layers=args.fallback_layers, log=cli._log)
+                       warmup=args.warmup, fallback_layers=args.fallback_layers,
+                       truncate_layers=args.truncate_layers, log=cli._log)
     files = write_bench(result, out, command_line(args))
     print(Path(files["markdown"]).read_text(), end="")
     print("wrote " + ", ".join(files.values()), file=sys.stderr)

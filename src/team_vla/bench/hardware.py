@@ -61,7 +61,7 @@ class ModelPlan:
     @property
     def label(self) -> str:
         depth = f"{self.layers} layers, truncated" if self.layers is not None else "all layers"
-        tag = " [FALLBACK]" if self.fallback else ""
+        tag = (" [TRUNCATED]" if self.reason.startswith("truncated on request") else " [FALLBACK]") if self.fallback else ""
         return f"{self.config} ({depth}), {self.dtype}, {self.device}{tag}"
 
 
