@@ -107,7 +107,7 @@ def test_rows_are_the_papers() -> None:
 
 def test_ablate_fills_every_row_and_resumes_without_recomputing(tmp_path: Path, task: TaskInfo) -> None:
     db, created = tmp_path / "ablate.sqlite", []
-    first = _ablate("components", db, task, created)
+    first = _ablate("components", db, task, created, layers=2)
     rows = first.results
     assert len(rows) == 12 and [r.ran for r in rows] == [1] * 12 and len({r.run_key for r in rows}) == 12
     assert all(r.episodes == 1 and r.kept_stage1 is not None for r in rows)
@@ -119,10 +119,10 @@ def test_ablate_fills_every_row_and_resumes_without_recomputing(tmp_path: Path, 
     assert by_key["K=3"].kept_stage1 >= by_key["most-similar"].kept_stage1 >= 128  # expansion only adds
     flops = [by_key[f"top-{m}"].flops_percent_7b for m in (50, 80, 110, 130)]
     assert flops == sorted(flops) and 30 < flops[0] < flops[-1] < 100
-    assert first.model_id == "random:tiny:seed=0:layers=4" and first.depth == 4
-    assert {r.row.config.merge_layer for r in rows if r.row.config} == {16}  # the paper's index, run at 16 * 4 / 32
+    assert first.model_id == "random:tiny:seed=0:layers=2" and first.depth == 2
+    assert {r.row.config.merge_layer for r in rows if r.row.config} == {16}  # the paper's index, run at 16 * 2 / 32
 
-    again = _ablate("components", db, task, created)
+    again = _ablate("components", db, task, created, layers=2)
     assert [r.ran for r in again.results] == [0] * 12 and [r.skipped for r in again.results] == [1] * 12
     assert [r.run_key for r in again.results] == [r.run_key for r in rows]
     assert [(r.kept_stage1, r.kept_stage2, r.successes) for r in again.results] == [
@@ -135,7 +135,7 @@ def test_ablate_fills_every_row_and_resumes_without_recomputing(tmp_path: Path, 
 
     files = write_outputs(again, tmp_path / "out", "team-vla ablate --study components ...")
     text = Path(files["markdown"]).read_text()
-    assert "random-weight model (random:tiny:seed=0:layers=4): its success rate says nothing" in text
+    assert "random-weight model (random:tiny:seed=0:layers=2): its success rate says nothing" in text
     assert "1 episode(s) per row" in text and "80.1 % / 67.4 ms / 51 tok" in text
     with open(files["csv"]) as f:
         table = list(csv.reader(f))

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from team_vla.bench import harness
-from team_vla.bench.command import run_bench, write_bench
 from team_vla.bench.flops import oft_analytic_flops, team_method_flops, token_counts
 from team_vla.bench.hardware import has_native_bf16, plan_model
 from team_vla.bench.projection import (
@@ -95,30 +94,24 @@ def test_cuda_event_timer_records_around_the_call_and_reads_after_sync() -> None
     assert ms == 7.5
     assert FakeEvent.log == ["new", "new", "record0", "call", "record1", "sync1", "elapsed0->1"]
     assert isinstance(harness.make_timer(torch.device("cpu")), harness.WallTimer)
+    assert isinstance(harness.make_timer(torch.device("cuda")), harness.CudaEventTimer)
 
 
-def test_bench_tiny_writes_report_json_and_figure5(tmp_path: Path) -> None:
+def test_interleaved_rounds_time_every_config_with_the_given_timer() -> None:
+    """The bench's loop with the CUDA-event timer (stand-in events) on a tiny model."""
     import torch
 
     FakeEvent.log = []
-    result = run_bench(config="tiny", methods=["fastv"], repeats=1, warmup=1, native_bf16=False,
-                       timer=harness.CudaEventTimer(torch.device("cuda"), event_factory=FakeEvent))
-    names = [r["config"] for r in result["rows"]]
-    assert names == ["full", "fastv_default"]
-    rows = {r["config"]: r for r in result["rows"]}
-    assert rows["full"]["flops_percent_7b"] == 100.0 and rows["full"]["final_visual_tokens"] == 512
-    assert rows["fastv_default"]["final_visual_tokens"] == 256  # FastV's default: 256 after layer 3
-    assert rows["fastv_default"]["flops_percent_7b"] == pytest.approx(65.5, abs=0.1)  # docs/results.md, same trace
-    assert all(r["predict_action_ms"]["samples"] == [7.5] and r["speedup_predict_action"] == 1.0 for r in rows.values())
-    assert len(FakeEvent.log) == 2 * 2 * 6  # 2 configs x 2 rounds (warm-up included) x 6 event calls
-    env = result["env"]
-    assert env["timer"] == "CUDA events" and env["native_bf16_cpu"] is False and "torch" in env and env["threads"] >= 1
-    files = write_bench(result, tmp_path / "out", "team-vla bench --config tiny")
-    text = Path(files["markdown"]).read_text()
-    assert "| fastv_default | 512x4 256x28 | 256 | 65.5 |" in text and "32-layer tiny-width probe" in text
-    saved = json.loads(Path(files["json"]).read_text())
-    assert saved["command"] == "team-vla bench --config tiny" and len(saved["rows"]) == 2
-    _check_png(Path(files["figure5"]))
+    model = harness.build_model(plan_model("tiny", "cpu"))
+    specs = harness.fit_specs({"full": None, "paper": harness.team_configs()["paper_budget_196_M80"]}, 2)
+    timer = harness.CudaEventTimer(torch.device("cuda"), event_factory=FakeEvent)
+    out = harness.interleaved(model, specs, repeats=2, warmup=1, frames=harness.make_inputs(0)[0],
+                              proprio=harness.make_inputs(0)[1], timer=timer)
+    assert out["full"].total == out["paper"].total == [7.5, 7.5]  # warm-up discarded
+    assert len(FakeEvent.log) == 2 * 3 * 6 and harness.paired_ratio(out["full"].total, out["paper"].total) == 1.0
+    assert out["paper"].stats.visual_after_stage2 == [80] and model.compressor.name == "none"
+    with pytest.raises(ValueError, match="needs the full model"):
+        harness.interleaved(model, {"paper": specs["paper"]}, 1, 0, None, None)
 
 
 def test_gpu_bench_script_runs_its_code_path_on_cpu(tmp_path: Path) -> None:
@@ -129,8 +122,17 @@ def test_gpu_bench_script_runs_its_code_path_on_cpu(tmp_path: Path) -> None:
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert {"bench.md", "bench.json", "figure5_final_tokens.png", "gpu.txt"} <= {p.name for p in out.iterdir()}
-    rows = json.loads((out / "bench.json").read_text())["rows"]
+    result = json.loads((out / "bench.json").read_text())
+    rows = result["rows"]
     assert [r["config"] for r in rows] == ["full", "fastv_default"]
+    assert result["command"].startswith("team-vla bench --config tiny --device cpu --methods fastv")
+    assert rows[0]["flops_percent_7b"] == 100.0 and rows[0]["final_visual_tokens"] == 512
+    assert rows[1]["flops_percent_7b"] == pytest.approx(65.5, abs=0.1)  # docs/results.md, FastV default, same trace
+    assert rows[0]["speedup_predict_action"] == 1.0 and len(rows[1]["predict_action_ms"]["samples"]) == 1
+    env = result["env"]
+    assert env["timer"] == "wall clock (perf_counter)" and env["threads"] >= 1 and "torch" in env and "team_vla" in env
+    text = (out / "bench.md").read_text()
+    assert "| fastv_default | 512x4 256x28 | 256 | 65.5 |" in text and "32-layer tiny-width probe" in text
     assert rows[1]["final_visual_tokens"] == 256 and rows[1]["visual_tokens_per_layer"] == [512] * 4 + [256] * 28
     assert rows[1]["timed_model_visual_tokens_per_layer"] == [512, 256]  # the 2-layer tiny model that was timed
     _check_png(out / "figure5_final_tokens.png")

@@ -217,7 +217,8 @@ def write_bench(result: dict[str, Any], out: Path, command: str) -> dict[str, st
     rows = result["rows"]
     full = next(r["final_visual_tokens"] for r in rows if r["config"] == "full")
     bar_plot(Path(files["figure5"]), [r["config"] for r in rows], [r["final_visual_tokens"] for r in rows],
-             f"Final visual tokens per method ({result['env']['model']}, random weights)", "visual tokens at the end",
+             f"Final visual tokens per method (32-layer traces; timed model {result['env']['model']}; random weights)",
+             "visual tokens at the end",
              reference=full, reference_label=f"full model: {full}")
     return files
 
