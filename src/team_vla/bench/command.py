@@ -23,9 +23,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import torch
-
-from team_vla.bench import harness
 from team_vla.bench.hardware import ModelPlan, has_native_bf16, plan_model
 
 FIGURE5 = "figure5_final_tokens.png"
@@ -34,6 +31,7 @@ FIGURE5 = "figure5_final_tokens.png"
 def select_specs(methods: Sequence[str] | None) -> dict[str, Any]:
     """``{"full": None, name: options}`` for ``methods`` ('team' = the paper budget and the
     four presets; a peer = its published default); None or empty = everything."""
+    from team_vla.bench import harness
     from team_vla.compress.api import make_options, registry
 
     known = ("team", *harness.PEERS)
@@ -71,6 +69,7 @@ def seven_b_flops(specs: dict[str, Any], model: Any, plan: ModelPlan,
     """FLOPs % at the 7B shape per config and the traces they come from: the timed model's
     own when it is the 7B, else each config's trace on a 32-layer probe (same token
     geometry, tiny width), priced at the 7B shape."""
+    from team_vla.bench import harness
     from team_vla.bench.projection import SEVEN_B_DEPTH, seven_b_model
 
     big = seven_b_model()
@@ -125,6 +124,10 @@ def run_bench(
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Measure everything; the JSON-ready result."""
+    import torch
+
+    from team_vla.bench import harness
+
     native = has_native_bf16() if native_bf16 is None else native_bf16
     kwargs = {} if fallback_layers is None else {"fallback_layers": fallback_layers}
     plan = plan_model(config, device, dtype, native_bf16=native, truncate_layers=truncate_layers, **kwargs)
@@ -174,6 +177,7 @@ def run_bench(
 
 
 def markdown(result: dict[str, Any], command: str) -> str:
+    from team_vla.bench import harness
     from team_vla.bench.output import markdown_table
 
     env = result["env"]
