@@ -12,7 +12,8 @@ TEAM's own matmuls included).
 Methods whose schedule the two counts do not determine (SparseVLM's several pruning
 points, ToMe's per-layer merges) get ``None``: no number rather than a wrong one.
 Prompt length: the word-level synthetic tokenizer's count of the run's instructions
-(the real Llama tokenizer gives a few more tokens; it moves the % by well under 1 point).
+(the real Llama tokenizer gives more; 10 more prompt tokens add 0.8 points at the paper
+budget: 42.6 % at 25 prompt tokens, 43.5 % at 35).
 """
 
 from __future__ import annotations
