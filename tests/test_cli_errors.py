@@ -173,3 +173,15 @@ def test_video_needs_imageio_and_a_writable_folder(
     code, err = _main([*argv, "--video-dir", str(tmp_path / "v")], capsys, monkeypatch)
     _check_line(code, err, "--video-dir needs imageio", "team-vla[video]")
     assert not (tmp_path / "r.sqlite").exists()
+
+
+def test_every_subcommand_help_renders(capsys: pytest.CaptureFixture[str]) -> None:
+    """argparse formats help strings with %: an unescaped '%' breaks `--help` (it did for bench)."""
+    parser = cli.build_parser()
+    top = parser.format_help()
+    assert "{'option_strings'" not in top
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    assert {"eval", "report", "quickstart", "serve", "viz", "ablate", "bench"} <= set(sub.choices)
+    for name, p in sub.choices.items():
+        text = p.format_help()
+        assert name in text and "usage:" in text

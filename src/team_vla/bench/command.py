@@ -228,7 +228,7 @@ def write_bench(result: dict[str, Any], out: Path, command: str) -> dict[str, st
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("bench", help="latency, speed-up, FLOPs % and own cost of every method, side by side",
+    p = sub.add_parser("bench", help="latency, speed-up, FLOPs %% and own cost of every method, side by side",
                        description=__doc__.splitlines()[0])
     p.add_argument("--methods", default=None, help="comma list from team,random,uniform,fastv,sparsevlm,efficientvla,tome "
                    "(default: all; 'team' = the paper budget and the four presets)")
