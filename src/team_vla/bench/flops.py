@@ -70,12 +70,17 @@ def vit_flops(t: TowerDims) -> float:
     return patch + t.blocks_run * block
 
 
-def llama_layer_flops(n: int, hidden: int, intermediate: int, heads: int, kv_heads: int) -> float:
-    """One decoder layer at ``n`` tokens: q/o + k/v projections, SwiGLU MLP, QK^T and AV."""
+def llama_layer_flops(
+    n: int, hidden: int, intermediate: int, heads: int, kv_heads: int, n_keys: int | None = None
+) -> float:
+    """One decoder layer at ``n`` tokens: q/o + k/v projections, SwiGLU MLP, QK^T and AV.
+
+    ``n_keys``: keys the ``n`` queries attend to when a method reuses cached keys/values of
+    tokens it did not compute (VLA-Cache); None = the ``n`` tokens themselves."""
     kv_dim = hidden * kv_heads // heads
     proj = 2.0 * n * (2 * hidden * hidden + 2 * hidden * kv_dim)
     mlp = 2.0 * n * 3 * hidden * intermediate
-    attn = 4.0 * n * n * hidden
+    attn = 4.0 * n * (n if n_keys is None else n_keys) * hidden
     return proj + mlp + attn
 
 
@@ -132,15 +137,20 @@ def analytic_flops(
     proprio_dim: int = 8,
     chunk: int = 8,
     action_dim: int = 7,
+    kv_len_per_layer: list[int] | None = None,
 ) -> StageFlops:
-    """Per-stage FLOPs of one sample with the given sequence length entering each layer."""
+    """Per-stage FLOPs of one sample with the given sequence length entering each layer
+    (and, for KV reuse, the keys each layer attended to)."""
     vision_dim = sum(t.embed_dim for t in towers)
     patches = towers[0].patches * num_images
+    keys = kv_len_per_layer if kv_len_per_layer is not None else [None] * len(seq_len_per_layer)
     return StageFlops(
         vision=num_images * sum(vit_flops(t) for t in towers),
         projector=projector_flops(patches, vision_dim, hidden),
         proprio=proprio_flops(proprio_dim, hidden),
-        backbone_layers=[llama_layer_flops(n, hidden, intermediate, heads, kv_heads) for n in seq_len_per_layer],
+        backbone_layers=[
+            llama_layer_flops(n, hidden, intermediate, heads, kv_heads, k) for n, k in zip(seq_len_per_layer, keys)
+        ],
         head=head_flops(chunk, action_dim, hidden),
     )
 
@@ -175,7 +185,9 @@ def oft_meta_model(config: Any) -> nn.Module:
         return OpenVLAOFT(config)
 
 
-def oft_analytic_flops(model: nn.Module, seq_len_per_layer: list[int]) -> StageFlops:
+def oft_analytic_flops(
+    model: nn.Module, seq_len_per_layer: list[int], kv_len_per_layer: list[int] | None = None
+) -> StageFlops:
     """Closed-form per-stage FLOPs of ``model`` (any device, meta included)."""
     cfg = model.config
     vis = model.vision_backbone
@@ -192,10 +204,30 @@ def oft_analytic_flops(model: nn.Module, seq_len_per_layer: list[int]) -> StageF
         cfg.proprio_dim,
         cfg.chunk,
         cfg.action_dim,
+        kv_len_per_layer,
     )
 
 
-def trace_flops(model: nn.Module, seq_len_per_layer: list[list[int]] | list[int], sample: int = 0) -> StageFlops:
+def _per_sample(rows: list[list[int]] | list[int], sample: int, name: str) -> list[int]:
+    lengths: list[int] = []
+    for row in rows:
+        if isinstance(row, (list, tuple)):
+            if not 0 <= sample < len(row):
+                raise ValueError(f"sample must be in [0, {len(row) - 1}], got {sample}")
+            lengths.append(int(row[sample]))
+        else:
+            lengths.append(int(row))
+    if any(n < 0 for n in lengths):
+        raise ValueError(f"{name} must be >= 0, got {lengths}")
+    return lengths
+
+
+def trace_flops(
+    model: nn.Module,
+    seq_len_per_layer: list[list[int]] | list[int],
+    sample: int = 0,
+    kv_len_per_layer: list[list[int]] | list[int] | None = None,
+) -> StageFlops:
     """Per-stage FLOPs of what a forward actually ran, from its recorded trace.
 
     ``seq_len_per_layer`` is ``model.last_stats.seq_len_per_layer`` ([layer][sample]: the
@@ -204,24 +236,22 @@ def trace_flops(model: nn.Module, seq_len_per_layer: list[list[int]] | list[int]
     FLOPs % is ``trace_flops(model, stats).total / trace_flops(model, [full] * L).total``.
     Methods that rescore with explicit attention probabilities add no matmuls (the same
     QK^T and AV run); the methods' own small matmuls are not counted here
-    (``team_method_flops`` gives TEAM's).
+    (``team_method_flops`` gives TEAM's). ``kv_len_per_layer`` (``last_stats.kv_len_per_layer``)
+    prices attention at the keys each layer attended to: with KV reuse (VLA-Cache) the
+    computed queries still attend to every cached key. Empty or None = the queries themselves.
     """
     depth = model.config.text.num_hidden_layers
     if len(seq_len_per_layer) != depth:
         raise ValueError(
             f"seq_len_per_layer needs {depth} entries (one per layer), got {len(seq_len_per_layer)}"
         )
-    lengths: list[int] = []
-    for row in seq_len_per_layer:
-        if isinstance(row, (list, tuple)):
-            if not 0 <= sample < len(row):
-                raise ValueError(f"sample must be in [0, {len(row) - 1}], got {sample}")
-            lengths.append(int(row[sample]))
-        else:
-            lengths.append(int(row))
-    if any(n < 0 for n in lengths):
-        raise ValueError(f"sequence lengths must be >= 0, got {lengths}")
-    return oft_analytic_flops(model, lengths)
+    lengths = _per_sample(seq_len_per_layer, sample, "sequence lengths")
+    keys = None
+    if kv_len_per_layer:
+        if len(kv_len_per_layer) != depth:
+            raise ValueError(f"kv_len_per_layer needs {depth} entries (one per layer), got {len(kv_len_per_layer)}")
+        keys = _per_sample(kv_len_per_layer, sample, "key counts")
+    return oft_analytic_flops(model, lengths, keys)
 
 
 def oft_counted_flops(model: nn.Module, seq_len_per_layer: list[int]) -> StageFlops:

@@ -21,15 +21,26 @@ Hooks that a method needs, and what the model promises in return:
   merging). The model re-derives the attention mask from ``state.layout.valid``, and the
   RoPE angles from ``state.position_ids`` (original positions are kept, so RoPE sees gaps).
 * ``attention_layers``: layers whose attention probabilities (B, H, S, S) the method needs
-  (FastV, SparseVLM). Only those layers leave SDPA for an explicit softmax.
-* ``kv_layers`` + ``transform_kv``: a method may replace keys/values of a layer (KV reuse as
-  in VLA-Cache) without the model changing.
+  (FastV, SparseVLM). Only those layers leave SDPA for an explicit softmax; with
+  ``probs_beside_sdpa`` they keep SDPA's output and compute the probabilities beside it.
+* ``kv_layers`` + ``transform_kv``: a method may replace keys/values of a layer (after RoPE)
+  without the model changing. It returns either ``(key, value)`` of the same shape, or
+  ``(key, value, key_valid)`` with a *different* key set of S_k positions and its (B, S_k)
+  validity: KV reuse (VLA-Cache) hands back the full sequence's keys/values, the computed
+  tokens' fresh ones scattered into a cache that holds the tokens not computed at this layer.
+  The layer's queries (its S tokens) then attend to those S_k keys; attention probabilities
+  of that layer are (B, H, S, S_k). The loop records the keys each layer attended to in
+  ``CompressionStats.kv_len_per_layer`` (the FLOPs of attention follow it).
 * ``skip_layers``: layers the method removes (EfficientVLA's layer skipping); the loop treats
   them as the identity on the residual stream and records 0 tokens for them.
 * ``SequenceState.attention_bias``: an additive per-key bias (ToMe's proportional attention,
   log of each merged token's size) that the model adds to every later layer's attention.
 * ``reset``: the model's owner calls it at an episode boundary, for methods that keep state
-  across frames (VLA-Cache, SpecPrune-VLA).
+  across frames (VLA-Cache, SpecPrune-VLA); ``model.reset()`` and the LIBERO policy's
+  ``reset()`` call it. Such methods report the bytes they hold between queries in
+  ``CompressionStats.state_bytes``.
+* ``observe_actions``: the policy hands over the actions it is about to execute (env units),
+  for methods whose next query depends on the robot's motion (SpecPrune-VLA's velocity switch).
 """
 
 from __future__ import annotations
@@ -111,6 +122,15 @@ class CompressionStats:
     seq_len_per_layer: list[list[int]] = field(default_factory=list)  # [layer][sample]
     timings_ms: dict[str, float] = field(default_factory=dict)
     kept_patches: list[list[list[int]]] = field(default_factory=list)  # [sample][view] -> patch ids
+    #: [layer][sample] keys each layer's queries attended to (= seq_len_per_layer unless a
+    #: method extended the key set through transform_kv; 0 for a skipped layer)
+    kv_len_per_layer: list[list[int]] = field(default_factory=list)
+    #: [layer][sample] tokens whose keys/values came from an earlier query (KV reuse)
+    kv_reused_per_layer: list[list[int]] = field(default_factory=list)
+    #: [sample] bytes the method holds between queries of an episode (frames, caches, maps)
+    state_bytes: list[int] = field(default_factory=list)
+    #: method-specific per-forward facts, JSON-friendly (e.g. a temporal method's mode)
+    info: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -118,6 +138,10 @@ class CompressionStats:
             "visual_after_stage1": self.visual_after_stage1,
             "visual_after_stage2": self.visual_after_stage2,
             "seq_len_per_layer": self.seq_len_per_layer,
+            "kv_len_per_layer": self.kv_len_per_layer,
+            "kv_reused_per_layer": self.kv_reused_per_layer,
+            "state_bytes": self.state_bytes,
+            "info": dict(self.info),
             "timings_ms": dict(self.timings_ms),
         }
 
@@ -135,6 +159,10 @@ class Compressor:
     needs_instruction_roles: bool = False
     #: layers the method removes: the loop skips them (identity on the residual stream)
     skip_layers: frozenset[int] = frozenset()
+    #: True: at ``attention_layers`` the output still comes from SDPA (bit for bit the plain
+    #: path) and the probabilities are computed beside it (one extra QK^T + softmax); False:
+    #: the output is ``probs @ V`` from the explicit softmax (the FastV-style eager path)
+    probs_beside_sdpa: bool = False
 
     def __init__(self) -> None:
         self.stats = CompressionStats()
@@ -163,8 +191,13 @@ class Compressor:
 
     def transform_kv(
         self, layer: int, key: Tensor, value: Tensor, state: SequenceState
-    ) -> tuple[Tensor, Tensor]:
+    ) -> tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]:
+        """(B, H_kv, S, hd) keys/values after RoPE -> the same shape, or ``(key, value,
+        key_valid)`` over another key set of S_k positions with its (B, S_k) bool validity."""
         return key, value
+
+    def observe_actions(self, actions: Any) -> None:
+        """The (K, action_dim) actions, env units, the policy will execute before its next query."""
 
     def end(self, state: SequenceState) -> None:
         """Called after the last layer (before the final norm)."""

@@ -103,7 +103,11 @@ class OFTPolicy:
         stats = getattr(self.model, "last_stats", None)
         s1, s2 = kept_tokens(stats)
         timings = dict(getattr(stats, "timings_ms", {}) or {})
-        return QueryResult(check_chunk(actions), latency, s1, s2, timings)
+        chunk = check_chunk(actions)
+        observe = getattr(getattr(self.model, "compressor", None), "observe_actions", None)
+        if observe is not None:  # methods that follow the robot's motion (SpecPrune-VLA's velocity switch)
+            observe(chunk)
+        return QueryResult(chunk, latency, s1, s2, timings)
 
 
 # ---------------------------------------------------------------------- construction

@@ -87,6 +87,7 @@ class RowwiseCompressor(Compressor):
         self.name = self.rows[0].name
         self.attention_layers = frozenset().union(*(c.attention_layers for c in self.rows))
         self.kv_layers = frozenset().union(*(c.kv_layers for c in self.rows))
+        self.probs_beside_sdpa = any(c.probs_beside_sdpa for c in self.rows)
 
     def check_model(self, num_layers: int) -> None:
         for c in self.rows:
@@ -109,6 +110,17 @@ class RowwiseCompressor(Compressor):
         super().begin(state)
         for c, r in zip(self.rows, split_rows(state)):
             c.begin(r)
+        # a method may choose its layers per forward (FastV, VLA-Cache): take them after begin
+        self.attention_layers = frozenset().union(*(c.attention_layers for c in self.rows))
+        self.kv_layers = frozenset().union(*(c.kv_layers for c in self.rows))
+        self._key_widths: dict[int, list[int]] = {}
+
+    def observe_actions(self, actions: object) -> None:
+        """(B, K, action_dim) actions: row ``i``'s go to row ``i``'s compressor."""
+        if len(actions) != len(self.rows):  # type: ignore[arg-type]
+            raise ValueError(f"observe_actions got {len(actions)} rows, RowwiseCompressor holds {len(self.rows)}")  # type: ignore[arg-type]
+        for c, a in zip(self.rows, actions):  # type: ignore[call-overload]
+            c.observe_actions(a)
 
     def before_backbone(self, state: SequenceState) -> SequenceState:
         return self._map(state, lambda c, r: c.before_backbone(r))
@@ -117,33 +129,66 @@ class RowwiseCompressor(Compressor):
         return self._map(state, lambda c, r: c.before_layer(layer, r))
 
     def after_attention(self, layer: int, probs: Tensor, state: SequenceState) -> None:
+        widths = getattr(self, "_key_widths", {}).get(layer)
         for i, (c, r) in enumerate(zip(self.rows, split_rows(state))):
             if layer in c.attention_layers:
                 n = r.hidden.shape[1]
-                c.after_attention(layer, probs[i : i + 1, :, :n, :n], r)
+                n_keys = widths[i] if widths is not None else n
+                c.after_attention(layer, probs[i : i + 1, :, :n, :n_keys], r)
 
-    def transform_kv(self, layer: int, key: Tensor, value: Tensor, state: SequenceState) -> tuple[Tensor, Tensor]:
-        keys, values = [], []
-        width = key.shape[2]
+    def transform_kv(
+        self, layer: int, key: Tensor, value: Tensor, state: SequenceState
+    ) -> tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]:
+        """Each row's own keys/values; if any row returns an extended key set (KV reuse), every
+        row's key set is packed to the left of a common width with a (B, S_k) validity mask."""
+        outs: list[tuple[Tensor, Tensor, Tensor]] = []
+        extended = False
         for i, (c, r) in enumerate(zip(self.rows, split_rows(state))):
             n = r.hidden.shape[1]
             k, v = key[i : i + 1, :, :n], value[i : i + 1, :, :n]
+            ok = r.layout.valid
             if layer in c.kv_layers:
-                k, v = c.transform_kv(layer, k, v, r)
-            keys.append(torch.cat([k, key[i : i + 1, :, n:width]], dim=2))
-            values.append(torch.cat([v, value[i : i + 1, :, n:width]], dim=2))
-        return torch.cat(keys), torch.cat(values)
+                out = c.transform_kv(layer, k, v, r)
+                if len(out) == 3:
+                    k, v, ok = out
+                    extended = True
+                else:
+                    k, v = out
+            outs.append((k, v, ok))
+        if not extended:
+            width = key.shape[2]
+            keys = [torch.cat([k, key[i : i + 1, :, k.shape[2] : width]], dim=2) for i, (k, _, _) in enumerate(outs)]
+            values = [torch.cat([v, value[i : i + 1, :, v.shape[2] : width]], dim=2) for i, (_, v, _) in enumerate(outs)]
+            return torch.cat(keys), torch.cat(values)
+        widths = [k.shape[2] for k, _, _ in outs]
+        self._key_widths[layer] = widths
+        width = max(widths)
+        keys = torch.cat([_pad(k.transpose(1, 2), width, 0.0).transpose(1, 2) for k, _, _ in outs])
+        values = torch.cat([_pad(v.transpose(1, 2), width, 0.0).transpose(1, 2) for _, v, _ in outs])
+        valid = torch.cat([_pad(ok, width, False) for _, _, ok in outs])
+        return keys, values, valid
 
     def end(self, state: SequenceState) -> None:
         for c, r in zip(self.rows, split_rows(state)):
             c.end(r)
-        merged = CompressionStats(visual_in=self.stats.visual_in, seq_len_per_layer=self.stats.seq_len_per_layer)
+        merged = CompressionStats(
+            visual_in=self.stats.visual_in,
+            seq_len_per_layer=self.stats.seq_len_per_layer,
+            kv_len_per_layer=self.stats.kv_len_per_layer,
+        )
         merged.timings_ms = dict(self.stats.timings_ms)
+        reused = [c.stats.kv_reused_per_layer for c in self.rows]
+        if any(reused):  # [layer][sample]: each row's own count (0 where a row reuses nothing)
+            depth = max(len(r) for r in reused)
+            merged.kv_reused_per_layer = [
+                [r[layer][0] if layer < len(r) else 0 for r in reused] for layer in range(depth)
+            ]
         for c in self.rows:
             s = c.stats
             merged.visual_after_stage1 += s.visual_after_stage1
             merged.visual_after_stage2 += s.visual_after_stage2
             merged.kept_patches += s.kept_patches
+            merged.state_bytes += s.state_bytes or [0]
             for k, v in s.timings_ms.items():
                 merged.timings_ms[k] = merged.timings_ms.get(k, 0.0) + v
         self.stats = merged

@@ -19,7 +19,8 @@ Why our own decoder layer (about 80 lines) instead of ``transformers``' ``LlamaD
 The loop follows ``team_vla.compress.base`` exactly: ``begin``, ``before_backbone``, then per
 layer ``before_layer`` -> (mask and RoPE re-derived from the returned state) -> layer (with
 ``transform_kv`` / explicit probabilities where asked) -> ``after_attention``; then ``end``
-and the final RMSNorm. There are no vocabulary logits.
+and the final RMSNorm. A ``transform_kv`` that returns an extended key set (KV reuse) gets
+its own key-padding mask for that layer; the queries stay the state's tokens. There are no vocabulary logits.
 """
 
 from __future__ import annotations
@@ -46,7 +47,8 @@ __all__ = [
     "key_padding_masks",
 ]
 
-KVHook = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]
+#: (key, value) -> (key, value) of the same shape, or (key, value, key_valid) over another key set
+KVHook = Callable[[Tensor, Tensor], tuple[Tensor, ...]]
 
 
 class RMSNorm(nn.Module):
@@ -125,19 +127,19 @@ class LlamaAttention(nn.Module):
         masks: tuple[Tensor | None, Tensor | None],
         want_probs: bool = False,
         kv_hook: KVHook | None = None,
+        probs_beside: bool = False,
     ) -> tuple[Tensor, Tensor | None]:
+        """``probs_beside``: the output comes from SDPA (bit for bit the plain path) and the
+        probabilities the method wants are computed on the side (one extra QK^T and softmax)."""
         b, s, _ = x.shape
         q = self.q_proj(x).view(b, s, self.num_heads, self.head_dim).transpose(1, 2)
         k = self.k_proj(x).view(b, s, self.num_kv_heads, self.head_dim).transpose(1, 2)
         v = self.v_proj(x).view(b, s, self.num_kv_heads, self.head_dim).transpose(1, 2)
         q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
         if kv_hook is not None:
-            k2, v2 = kv_hook(k, v)
-            if k2.shape != k.shape or v2.shape != v.shape:
-                raise ValueError(
-                    f"transform_kv must keep key/value shapes {tuple(k.shape)}, got {tuple(k2.shape)}/{tuple(v2.shape)}"
-                )
-            k, v = k2, v2
+            k, v, extended = _checked_kv(k, v, kv_hook(k, v))
+            if extended is not None:  # another key set (KV reuse): its own padding mask
+                masks = key_padding_masks(extended, q.dtype)
         if self.num_kv_heads != self.num_heads:
             rep = self.num_heads // self.num_kv_heads
             k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
@@ -147,11 +149,36 @@ class LlamaAttention(nn.Module):
             if masks[1] is not None:
                 scores = scores + masks[1]
             probs = F.softmax(scores, dim=-1, dtype=torch.float32).to(q.dtype)
+        if want_probs and not probs_beside:
             out = torch.matmul(probs, v)
         else:
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=masks[0], dropout_p=0.0, is_causal=False)
         out = out.transpose(1, 2).reshape(b, s, self.num_heads * self.head_dim)
         return self.o_proj(out), probs
+
+
+def _checked_kv(k: Tensor, v: Tensor, out: tuple[Tensor, ...]) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Validate what ``transform_kv`` returned: same-shape (key, value), or an extended key set
+    (key, value, key_valid) with the same batch, heads and head size."""
+    if len(out) == 2:
+        k2, v2 = out
+        if k2.shape != k.shape or v2.shape != v.shape:
+            raise ValueError(
+                f"transform_kv must keep key/value shapes {tuple(k.shape)}, got {tuple(k2.shape)}/{tuple(v2.shape)} "
+                "(return (key, value, key_valid) for another key set)"
+            )
+        return k2, v2, None
+    if len(out) != 3:
+        raise ValueError(f"transform_kv must return (key, value) or (key, value, key_valid), got {len(out)} items")
+    k2, v2, valid = out
+    b, h, _, d = k.shape
+    if k2.dim() != 4 or k2.shape != v2.shape or (k2.shape[0], k2.shape[1], k2.shape[3]) != (b, h, d):
+        raise ValueError(
+            f"transform_kv's extended keys/values must be ({b}, {h}, S_k, {d}), got {tuple(k2.shape)}/{tuple(v2.shape)}"
+        )
+    if valid.dtype != torch.bool or tuple(valid.shape) != (b, k2.shape[2]):
+        raise ValueError(f"key_valid must be a ({b}, {k2.shape[2]}) bool tensor, got {valid.dtype} {tuple(valid.shape)}")
+    return k2, v2, valid
 
 
 class LlamaMLP(nn.Module):
@@ -185,8 +212,9 @@ class LlamaDecoderLayer(nn.Module):
         masks: tuple[Tensor | None, Tensor | None],
         want_probs: bool = False,
         kv_hook: KVHook | None = None,
+        probs_beside: bool = False,
     ) -> tuple[Tensor, Tensor | None]:
-        h, probs = self.self_attn(self.input_layernorm(x), cos, sin, masks, want_probs, kv_hook)
+        h, probs = self.self_attn(self.input_layernorm(x), cos, sin, masks, want_probs, kv_hook, probs_beside)
         x = x + h
         x = x + self.mlp(self.post_attention_layernorm(x))
         return x, probs
@@ -228,6 +256,7 @@ class LlamaBackbone(nn.Module):
                 state = compressor.before_layer(i, state)
                 if i in compressor.skip_layers:  # a removed layer: identity, no compute
                     compressor.stats.seq_len_per_layer.append([0] * state.layout.batch_size)
+                    compressor.stats.kv_len_per_layer.append([0] * state.layout.batch_size)
                     continue
                 compressor.stats.seq_len_per_layer.append(state.layout.lengths().tolist())
                 if state.position_ids is not pos_seen:  # re-derive RoPE only when a hook changed S
@@ -237,8 +266,15 @@ class LlamaBackbone(nn.Module):
                     masks = key_padding_masks(state.layout.valid, state.hidden.dtype, state.attention_bias)
                     layout_seen, bias_seen = state.layout, state.attention_bias
                 want = i in compressor.attention_layers
-                hook = _kv_hook(compressor, i, state) if i in compressor.kv_layers else None
-                hidden, probs = layer(state.hidden, cos, sin, masks, want_probs=want, kv_hook=hook)
+                keys_seen: list[list[int]] = []
+                hook = _kv_hook(compressor, i, state, keys_seen) if i in compressor.kv_layers else None
+                if hook is not None and state.attention_bias is not None:
+                    hook = _no_bias_with_extended_keys(hook)
+                hidden, probs = layer(state.hidden, cos, sin, masks, want_probs=want, kv_hook=hook,
+                                      probs_beside=compressor.probs_beside_sdpa)
+                compressor.stats.kv_len_per_layer.append(
+                    keys_seen[0] if keys_seen else compressor.stats.seq_len_per_layer[-1]
+                )
                 state = replace(state, hidden=hidden)
                 if want:
                     compressor.after_attention(i, probs, state)
@@ -246,8 +282,26 @@ class LlamaBackbone(nn.Module):
         return replace(state, hidden=self.norm(state.hidden))
 
 
-def _kv_hook(compressor: Compressor, layer: int, state: SequenceState) -> KVHook:
-    def hook(k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
-        return compressor.transform_kv(layer, k, v, state)
+def _kv_hook(compressor: Compressor, layer: int, state: SequenceState, keys_seen: list[list[int]]) -> KVHook:
+    """``transform_kv`` bound to one layer; an extended key set's per-sample size goes to ``keys_seen``."""
+
+    def hook(k: Tensor, v: Tensor) -> tuple[Tensor, ...]:
+        out = compressor.transform_kv(layer, k, v, state)
+        if len(out) == 3:
+            keys_seen.append(out[2].sum(dim=1).tolist())
+        return out
 
     return hook
+
+
+def _no_bias_with_extended_keys(hook: KVHook) -> KVHook:
+    def checked(k: Tensor, v: Tensor) -> tuple[Tensor, ...]:
+        out = hook(k, v)
+        if len(out) == 3:
+            raise ValueError(
+                "a per-key attention_bias (ToMe's proportional attention) cannot be combined with an extended key set "
+                "from transform_kv: the bias covers the layer's own tokens only"
+            )
+        return out
+
+    return checked

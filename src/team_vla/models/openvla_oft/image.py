@@ -41,6 +41,7 @@ __all__ = [
     "center_crop_resize",
     "normalize_for_towers",
     "libero_pipeline",
+    "frames_from_pixel_values",
 ]
 
 # The processor's constants: ImageNet mean/std as the released checkpoint stores them
@@ -277,3 +278,22 @@ def libero_pipeline(raw_env_frame: np.ndarray, size: int = IMAGE_SIZE, center_cr
     if center_crop:
         frame = center_crop_resize(frame, CROP_AREA, size)
     return frame
+
+
+def frames_from_pixel_values(pixel_values: torch.Tensor, norms: tuple[TowerNorm, ...] = TOWER_NORMS) -> torch.Tensor:
+    """(B, 3 * towers * V, H, W) pixel values -> (B, V, 3, H, W) float32 0-255 frames, as the policy saw them.
+
+    The processed uint8 image is recovered from the last tower's channels by undoing its
+    normalisation and rounding (exact for float32 pixel values of uint8 images), so
+    frame-difference methods (VLA-Cache, SpecPrune-VLA) compare the raw values their code
+    compares without the model passing images twice.
+    """
+    towers = len(norms)
+    b, c, h, w = pixel_values.shape
+    if c % (3 * towers):
+        raise ValueError(f"pixel_values must have a multiple of {3 * towers} channels, got {c}")
+    views = c // (3 * towers)
+    mean = torch.tensor(norms[-1][0], dtype=torch.float32, device=pixel_values.device).view(1, 1, 3, 1, 1)
+    std = torch.tensor(norms[-1][1], dtype=torch.float32, device=pixel_values.device).view(1, 1, 3, 1, 1)
+    last = pixel_values.to(torch.float32).view(b, views, towers, 3, h, w)[:, :, -1]
+    return ((last * std + mean) * 255.0).round().clamp(0.0, 255.0)

@@ -28,6 +28,7 @@ from team_vla.models.openvla_oft import checkpoint as ckpt
 from team_vla.models.openvla_oft.backbone import LlamaBackbone
 from team_vla.models.openvla_oft.config import OFTConfig
 from team_vla.models.openvla_oft.heads import L1RegressionActionHead
+from team_vla.models.openvla_oft.image import TOWER_NORMS, frames_from_pixel_values
 from team_vla.models.openvla_oft.projector import FusedProjector, ProprioProjector
 from team_vla.models.openvla_oft.recipe import recipe_tensor
 from team_vla.models.openvla_oft.sequence import assemble_sequence, split_prompts
@@ -124,7 +125,7 @@ class OpenVLAOFT(nn.Module):
         return self.language_model.model.embed_tokens.weight.device
 
     def reset(self) -> None:
-        """Episode boundary: forget per-episode compressor state."""
+        """Episode boundary: forget per-episode compressor state (frames, caches of temporal methods)."""
         self._compressor.reset()
 
     # ------------------------------------------------------------------ construction
@@ -274,6 +275,8 @@ class OpenVLAOFT(nn.Module):
             if bad:
                 raise ValueError(f"input_ids row {i} holds ids outside [0, {cfg.text.vocab_size}): {bad[:5]}")
         timing = CompressionStats()
+        norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
+        frames = frames_from_pixel_values(pixel_values.to(dev), norms)  # before any cast to bf16
         pixel_values = pixel_values.to(device=dev, dtype=dtype)
         with Timer(timing, "vision", dev):
             features = self.vision_backbone(pixel_values)
@@ -288,7 +291,7 @@ class OpenVLAOFT(nn.Module):
             hidden, position_ids, layout = assemble_sequence(
                 rows, token_emb, patches, proprio_emb, flat[-1], cfg.num_readout, self.vision_backbone.grid
             )
-            state = SequenceState(hidden, position_ids, layout, extras={"pixel_values": pixel_values})
+            state = SequenceState(hidden, position_ids, layout, extras={"pixel_values": pixel_values, "frames": frames})
             state = lm(state, self._compressor, timing if self.profile_layers else None)
             readout = state.layout.readout
             counts = readout.sum(dim=1).tolist()

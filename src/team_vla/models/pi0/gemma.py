@@ -240,7 +240,13 @@ class PrefixGemma(nn.Module):
                 h, _ = layer.input_layernorm(x)
                 k, v = layer.self_attn.kv(h, cos, sin)
                 if i in compressor.kv_layers:
-                    k2, v2 = compressor.transform_kv(i, k, v, state)
+                    out = compressor.transform_kv(i, k, v, state)
+                    if len(out) != 2:
+                        raise ValueError(
+                            f"method {compressor.name!r} returns an extended key set from transform_kv (KV reuse), "
+                            "which pi0's prefix does not support (the action expert reads each layer's K/V)"
+                        )
+                    k2, v2 = out
                     if k2.shape != k.shape or v2.shape != v.shape:
                         raise ValueError(
                             f"transform_kv must keep key/value shapes {tuple(k.shape)}, got "
