@@ -15,7 +15,7 @@ from team_vla.compress.api import make_compressor, make_options
 from team_vla.eval.policy import build_policy, fit_to_depth
 from team_vla.methods import EfficientVLAOptions, FastVOptions, SparseVLMOptions, ToMeOptions
 
-NAMES = ["team", "none", "random", "uniform", "fastv", "sparsevlm", "efficientvla", "tome"]
+NAMES = ["team", "none", "random", "uniform", "fastv", "sparsevlm", "efficientvla", "tome", "vla_cache", "specprune"]
 
 
 class FakeModel:

@@ -16,6 +16,9 @@ from test_pi0_model import assert_batch_equals_singles, make_inputs
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
+#: temporal methods that read OFT's frames (extras["frames"]), which pi0's prefix does not pass
+FRAME_METHODS = {"vla_cache", "specprune"}
+
 
 @pytest.fixture(scope="module", params=[False, True], ids=["pi0", "pi05"])
 def tiny(request: pytest.FixtureRequest) -> Pi0:
@@ -163,6 +166,10 @@ def test_every_registered_method_runs_on_pi0(tiny: Pi0) -> None:
         else:
             spec = options()
             spec = spec.fit_to_depth(tiny.num_backbone_layers) if hasattr(spec, "fit_to_depth") else spec
+        if name in FRAME_METHODS:  # they compare the frames of consecutive queries: refused on pi0, clearly
+            with compressed(tiny, spec), pytest.raises(ValueError, match="frames of consecutive queries.*pi0 does not"):
+                tiny.sample_actions(**x)
+            continue
         with compressed(tiny, spec):
             out = tiny.sample_actions(**x)
         assert out.shape == plain.shape and bool(torch.isfinite(out).all()), name

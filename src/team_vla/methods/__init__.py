@@ -10,13 +10,15 @@ from typing import Any
 
 from team_vla.compress.api import registry
 # registration order = listing order
-from team_vla.methods import team, random, uniform, fastv, sparsevlm, efficientvla, tome  # noqa: F401, I001
+from team_vla.methods import team, random, uniform, fastv, sparsevlm, efficientvla, tome, vla_cache, specprune  # noqa: F401, I001
 from team_vla.methods.efficientvla import EfficientVLACompressor, EfficientVLAOptions
 from team_vla.methods.fastv import FastVCompressor, FastVOptions
 from team_vla.methods.random import RandomCompressor, RandomOptions
 from team_vla.methods.sparsevlm import SparseVLMCompressor, SparseVLMOptions
+from team_vla.methods.specprune import SpecPruneCompressor, SpecPruneOptions
 from team_vla.methods.tome import ToMeCompressor, ToMeOptions
 from team_vla.methods.uniform import UniformCompressor, UniformOptions
+from team_vla.methods.vla_cache import VLACacheCompressor, VLACacheOptions
 
 __all__ = [
     "available",
@@ -28,10 +30,14 @@ __all__ = [
     "RandomOptions",
     "SparseVLMCompressor",
     "SparseVLMOptions",
+    "SpecPruneCompressor",
+    "SpecPruneOptions",
     "ToMeCompressor",
     "ToMeOptions",
     "UniformCompressor",
     "UniformOptions",
+    "VLACacheCompressor",
+    "VLACacheOptions",
 ]
 
 
