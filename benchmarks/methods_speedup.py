@@ -17,6 +17,12 @@ layers are inside the backbone time) as % of the full forward.
 
     python benchmarks/methods_speedup.py --json results/methods_speedup.json        # 7B, bf16, CPU
     python benchmarks/methods_speedup.py --config tiny --repeats 2 --warmup 1       # smoke run
+
+Consecutive-query mode (``--consecutive N``, see ``temporal_queries.py``): the temporal
+methods (VLA-Cache, SpecPrune-VLA) and TEAM on N query frames of a real LIBERO episode, each
+configuration keeping its own per-episode state across the sequence:
+
+    python benchmarks/methods_speedup.py --consecutive 10 --frames results/libero_queries.npz --json results/temporal.json
 """
 
 from __future__ import annotations
@@ -119,7 +125,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--warmup", type=int, default=1, help="untimed rounds first")
     parser.add_argument("--only", nargs="*", default=None, help="subset of config names (full always runs)")
     parser.add_argument("--json", default=None)
+    parser.add_argument("--consecutive", type=int, default=None,
+                        help="consecutive-query mode: N query frames of a LIBERO episode (temporal methods)")
+    parser.add_argument("--frames", default="results/libero_queries.npz",
+                        help="consecutive mode: the query frames (rendered from LIBERO and saved here if missing)")
+    parser.add_argument("--no-team", action="store_true", help="consecutive mode: leave TEAM out")
     args = parser.parse_args(argv)
+    if args.consecutive is not None and args.consecutive < 1:
+        parser.error(f"--consecutive must be >= 1, got {args.consecutive}")
 
     dtype = getattr(torch, args.dtype)
     device = torch.device(args.device)
@@ -131,6 +144,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     model = OpenVLAOFT.random(cfg, seed=0, dtype=dtype).to(device).eval()
     print(f"built {args.config} model ({depth} layers) in {time.perf_counter() - t0:.1f} s ({args.dtype}, {device})",
           flush=True)
+    label = f"{args.config} ({depth} layers{', truncated' if args.layers else ''}), {args.dtype}, {device}"
+    if args.consecutive is not None:
+        from temporal_queries import run_consecutive  # noqa: PLC0415
+
+        result = {"benchmark": "methods_speedup_consecutive", "model": args.config, "layers": depth,
+                  "truncated": args.layers is not None, "dtype": args.dtype, "device": str(device),
+                  **run_consecutive(model, args, label), "env": environment()}
+        write_json(args.json, result)
+        return result
     tiny = OFTConfig.tiny()
     probe = OpenVLAOFT.random(tiny.with_(text=replace(tiny.text, num_hidden_layers=depth)), seed=0)
     frames, proprio = make_inputs(0)
@@ -209,7 +231,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         rows.append(row)
         print(f"{name:<26}{run_lengths(per_layer):<40}{row['flops_percent']:>7.1f}%{paired_bb:>10.2f}x"
               f"{paired_total:>9.2f}x{row['own_percent_of_full_forward']:>6.2f}%")
-    label = f"{args.config} ({depth} layers{', truncated' if args.layers else ''}), {args.dtype}, {device}"
     print(f"\n{label}; {args.repeats} timed rounds after {args.warmup} warm-up, interleaved; speed-ups are the median "
           "over rounds of full / config in the same round; FLOPs include the vision towers.")
     result = {

@@ -1,0 +1,188 @@
+"""Consecutive-query mode of the methods benchmark: the temporal methods (VLA-Cache,
+SpecPrune-VLA) on a sequence of query frames from a real LIBERO episode, against the full model.
+
+The sequence: LIBERO ``libero_spatial`` task 0, initial state 0, seed 0, the protocol's reset and
+10 no-ops, then a *fixed* action sequence (a slow circle in x/y with a descent and a rise,
+gripper open: :func:`fixed_action`; not a policy's actions, so every configuration sees the same
+frames); the raw frames and robot state are kept every 8 env steps (the open-loop chunk), i.e.
+exactly what a policy would be queried with. They are saved to ``--frames`` (npz) and reused.
+
+Each configuration keeps its own compressor for the whole sequence (reset once at its start,
+as the rollout does); the queries are interleaved (query i of every configuration, then query
+i + 1) so machine noise hits all alike; SpecPrune-VLA is handed the 8 actions executed after
+each query (its velocity switch). Reported per configuration and query: ``predict_action``
+wall time, paired speed-up full / method at the same query (first query, and the median over
+the others = steady state), FLOPs % of the full model (attention priced at the keys each layer
+attended to; the methods' side softmax QK^T and TEAM's own matmuls included), the method's own
+timed work, and the bytes it holds between queries.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from team_vla import TeamConfig
+from team_vla.bench.flops import team_method_flops, trace_flops
+from team_vla.compress.api import make_compressor, make_options
+
+UNNORM = "libero_spatial_no_noops"
+SUITE, TASK, INIT, SEED, STRIDE = "libero_spatial", 0, 0, 0, 8
+METHODS = ("vla_cache", "specprune")
+
+
+def fixed_action(step: int) -> np.ndarray:
+    """The env action at policy step ``step`` (env units, gripper -1 = open)."""
+    phase = 2 * math.pi * step / 48
+    z = -0.3 if step < 40 else 0.3
+    return np.array([0.5 * math.cos(phase), 0.5 * math.sin(phase), z, 0.0, 0.0, 0.0, -1.0])
+
+
+def render_queries(queries: int, path: Path) -> dict[str, Any]:
+    """Render ``queries`` query observations (8 env steps apart) and save them to ``path``."""
+    from team_vla.eval.libero_env import close_env, get_task, load_init_states, make_env, reset_env
+    from team_vla.eval.protocol import NOOP_ACTION, NUM_NOOP_STEPS, policy_input
+
+    task = get_task(SUITE, TASK)
+    env = make_env(task)
+    try:
+        obs = reset_env(env, load_init_states(task)[INIT], SEED)
+        for _ in range(NUM_NOOP_STEPS):
+            obs, _, _, _ = env.step(list(NOOP_ACTION))
+        agent, wrist, proprio, actions = [], [], [], []
+        step = 0
+        for _ in range(queries):
+            q = policy_input(obs)
+            agent.append(q.agent_frame)
+            wrist.append(q.wrist_frame)
+            proprio.append(q.proprio)
+            chunk = [fixed_action(step + i) for i in range(STRIDE)]
+            actions.append(np.stack(chunk))
+            for a in chunk:
+                obs, _, _, _ = env.step(a.tolist())
+            step += STRIDE
+    finally:
+        close_env(env)
+    data = dict(agent=np.stack(agent), wrist=np.stack(wrist), proprio=np.stack(proprio), actions=np.stack(actions),
+                instruction=np.array(task.language))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **data)
+    return data
+
+
+def load_queries(path: Path, queries: int) -> dict[str, Any]:
+    if path.is_file():
+        with np.load(path) as f:
+            data = {k: f[k] for k in f.files}
+        if len(data["agent"]) >= queries:
+            return data
+    return render_queries(queries, path)
+
+
+def _forward(model: Any, compressor: Any, images: list[np.ndarray], instruction: str, proprio: np.ndarray) -> tuple[float, Any]:
+    model.compressor = compressor  # the configuration's own instance: its episode state carries over
+    device = model.device
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    t = time.perf_counter()
+    model.predict_action(images, instruction, proprio, unnorm_key=UNNORM)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return (time.perf_counter() - t) * 1e3, model.last_stats
+
+
+def query_flops(model: Any, compressor: Any, spec: Any, stats: Any, n_instr: int) -> float:
+    """Traced FLOPs (keys attended to), the side softmax QK^T of probs-beside-SDPA methods, TEAM's own."""
+    flops = trace_flops(model, stats.seq_len_per_layer, kv_len_per_layer=stats.kv_len_per_layer).total
+    d = model.config.text.hidden_size
+    if compressor.probs_beside_sdpa:
+        for layer in compressor.attention_layers:
+            flops += 2.0 * stats.seq_len_per_layer[layer][0] * stats.kv_len_per_layer[layer][0] * d
+    if isinstance(spec, TeamConfig):
+        kept = sum(stats.visual_after_stage1[0]) if stats.visual_after_stage1 else stats.visual_in[0]
+        flops += team_method_flops(n_instr, stats.visual_in[0], kept, spec.merge_budget, n_instr + 56, d)
+    return flops
+
+
+def run_consecutive(model: Any, args: Any, label: str) -> dict[str, Any]:
+    from team_speedup import configs as team_configs  # noqa: PLC0415 - benchmarks/ is on sys.path
+
+    depth = model.config.text.num_hidden_layers
+    data = load_queries(Path(args.frames), args.consecutive)
+    n = args.consecutive
+    instruction = str(data["instruction"])
+    specs: dict[str, Any] = {"full": None}
+    if not args.no_team:
+        name, team = next((k, v) for k, v in team_configs(196, 80).items() if k.startswith("paper_budget"))
+        specs[f"team_{name}"] = team if depth > 16 else team.replace(merge_layer=depth // 2)
+    for method in METHODS:
+        specs[f"{method}_default"] = make_options(method).fit_to_depth(depth)
+    n_instr = int(model.processor([[data["agent"][0], data["wrist"][0]]], [instruction])["instruction_mask"].sum())
+    rows: dict[str, dict[str, list[Any]]] = {k: {"ms": [], "flops": [], "own_ms": [], "state_bytes": [], "visual": [],
+                                                  "info": []} for k in specs}
+    compressors = {k: make_compressor(v) for k, v in specs.items()}
+    for c in compressors.values():
+        c.check_model(depth)
+        c.reset()  # the episode starts
+    full_flops = None
+    for i in range(n):
+        images = [data["agent"][i], data["wrist"][i]]
+        for name, spec in specs.items():
+            ms, st = _forward(model, compressors[name], images, instruction, data["proprio"][i])
+            compressors[name].observe_actions(data["actions"][i])
+            flops = query_flops(model, compressors[name], spec, st, n_instr)
+            if name == "full":
+                full_flops = flops
+            r = rows[name]
+            r["ms"].append(ms)
+            r["flops"].append(flops)
+            r["own_ms"].append(sum(v for k, v in st.timings_ms.items() if k.startswith("method.") or k in ("stage1", "stage2")))
+            r["state_bytes"].append(st.state_bytes[0] if st.state_bytes else 0)
+            r["visual"].append([max(0, row[0] - (st.seq_len_per_layer[0][0] - st.visual_in[0])) for row in st.seq_len_per_layer])
+            r["info"].append(dict(st.info))
+        print(f"query {i + 1}/{n}: " + ", ".join(f"{k} {rows[k]['ms'][-1]:.0f} ms" for k in specs), flush=True)
+    model.compressor = make_compressor(None)
+    full = rows["full"]
+    out_rows = []
+    header = f"{'config':<34}{'x first':>8}{'x steady':>9}{'FLOPs % first':>14}{'FLOPs % steady':>15}{'own %':>7}{'held MiB':>9}"
+    print("\n" + header)
+    for name, spec in specs.items():
+        r = rows[name]
+        ratio = [f / m for f, m in zip(full["ms"], r["ms"])]
+        frac = [100 * f / g for f, g in zip(r["flops"], full["flops"])]
+        own = [100 * o / f for o, f in zip(r["own_ms"], full["ms"])]
+        row = {
+            "config": name,
+            "method": "none" if spec is None else ("team" if isinstance(spec, TeamConfig) else name.rsplit("_", 1)[0]),
+            "options": None if spec is None else spec.to_dict(),
+            "predict_action_ms": r["ms"],
+            "speedup_per_query": ratio,
+            "speedup_first": ratio[0],
+            "speedup_steady": statistics.median(ratio[1:]) if n > 1 else None,
+            "flops_percent_per_query": frac,
+            "flops_percent_first": frac[0],
+            "flops_percent_steady": statistics.median(frac[1:]) if n > 1 else None,
+            "own_ms_per_query": r["own_ms"],
+            "own_percent_steady": statistics.median(own[1:]) if n > 1 else own[0],
+            "state_bytes_per_query": r["state_bytes"],
+            "state_bytes_max": max(r["state_bytes"]),
+            "visual_tokens_per_layer_per_query": r["visual"],
+            "info_per_query": r["info"],
+        }
+        out_rows.append(row)
+        steady = row["speedup_steady"] if row["speedup_steady"] is not None else float("nan")
+        fsteady = row["flops_percent_steady"] if row["flops_percent_steady"] is not None else float("nan")
+        print(f"{name:<34}{row['speedup_first']:>7.2f}x{steady:>8.2f}x{row['flops_percent_first']:>13.1f}%"
+              f"{fsteady:>14.1f}%{row['own_percent_steady']:>6.2f}%{row['state_bytes_max'] / 2**20:>9.1f}")
+    print(f"\n{label}; {n} consecutive queries ({STRIDE} env steps apart) of {SUITE} task {TASK}, fixed actions; one pass, "
+          "queries interleaved across configurations; speed-up = full / config at the same query (first query; "
+          "steady = median over queries 2..N); FLOPs include the vision towers.")
+    return {"rows": out_rows, "queries": n, "stride_env_steps": STRIDE, "suite": SUITE, "task": TASK,
+            "init_state": INIT, "seed": SEED, "instruction": instruction, "actions": "fixed (fixed_action)",
+            "frames_file": str(args.frames)}
