@@ -34,8 +34,7 @@ CASES = {
 }
 
 
-#: methods with per-episode state: 9-step episodes (two queries: the second uses the first's
-#: frames and cache); their reset between episodes is tested in test_temporal_libero.py
+#: methods with per-episode state: two-query episodes in test_temporal_libero.py
 TEMPORAL = ["vla_cache", "specprune"]
 
 
@@ -48,10 +47,10 @@ import json, sys
 from team_vla import cli
 cases, folder = json.loads(sys.argv[1]), sys.argv[2]
 codes = {}
-for method, (options, steps) in cases.items():
+for method, options in cases.items():
     print(f"=== {method}", flush=True)
     codes[method] = cli.main(["eval", "--suite", "libero_spatial", "--random-model", "tiny", "--method", method,
-                              "--tasks", "0", "--trials", "1", "--max-steps", str(steps), "--db", f"{folder}/{method}.sqlite",
+                              "--tasks", "0", "--trials", "1", "--max-steps", "8", "--db", f"{folder}/{method}.sqlite",
                               "--no-progress", *options])
 print("CODES " + json.dumps(codes), flush=True)
 """
@@ -62,8 +61,7 @@ def episodes(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, 
     folder = tmp_path_factory.mktemp("method_episodes")
     env = {k: v for k, v in os.environ.items() if k != "TEAM_VLA_DEBUG"}
     proc = subprocess.run(
-        [sys.executable, "-c", DRIVER, json.dumps({**{m: [c[0], 8] for m, c in CASES.items()},
-                                                  **{m: [[], 9] for m in TEMPORAL}}), str(folder)],
+        [sys.executable, "-c", DRIVER, json.dumps({m: c[0] for m, c in CASES.items()}), str(folder)],
         cwd=folder, env=env, capture_output=True, text=True, timeout=900,
     )
     codes = json.loads(proc.stdout.split("CODES ", 1)[1]) if "CODES " in proc.stdout else {}
@@ -97,21 +95,3 @@ def test_cli_runs_a_real_episode_with_each_method(episodes, method: str) -> None
     else:
         assert 105 < row["kept_stage2_mean"] < 512
     assert row["latency_mean_ms"] > 0
-
-
-@pytest.mark.parametrize("method", TEMPORAL)
-def test_cli_runs_a_two_query_episode_with_each_temporal_method(episodes, method: str) -> None:
-    folder, codes, log = episodes
-    assert codes.get(method) == 0, log
-    section = log.split(f"=== {method}", 1)[1].split("===", 1)[0]
-    assert "libero_spatial: 0/1 successful" in section
-    conn = sqlite3.connect(str(folder / f"{method}.sqlite"))
-    conn.row_factory = sqlite3.Row
-    try:
-        (row,) = [dict(r) for r in conn.execute("SELECT * FROM episodes")]
-    finally:
-        conn.close()
-    assert row["status"] == "finished" and row["steps"] == 9 and row["num_queries"] == 2
-    assert row["method"] == method and row["latency_mean_ms"] > 0
-    assert json.loads(row["config_json"]) == json.loads(json.dumps(fit_to_depth(make_options(method), 2).to_dict()))
-    assert 0 < row["kept_stage2_mean"] <= 512
