@@ -7,8 +7,8 @@ gripper open: :func:`fixed_action`; not a policy's actions, so every configurati
 frames); the raw frames and robot state are kept every 8 env steps (the open-loop chunk), i.e.
 exactly what a policy would be queried with. They are saved to ``--frames`` (npz) and reused.
 
-Each configuration keeps its own compressor for the whole sequence (reset once at its start,
-as the rollout does); the queries are interleaved (query i of every configuration, then query
+After ``--warmup`` untimed full-model forwards, each configuration keeps its own compressor
+for the whole sequence (reset once at its start, as the rollout does); the queries are interleaved (query i of every configuration, then query
 i + 1) so machine noise hits all alike; SpecPrune-VLA is handed the 8 actions executed after
 each query (its velocity switch). Reported per configuration and query: ``predict_action``
 wall time, paired speed-up full / method at the same query (first query, and the median over
@@ -130,15 +130,14 @@ def run_consecutive(model: Any, args: Any, label: str) -> dict[str, Any]:
     for c in compressors.values():
         c.check_model(depth)
         c.reset()  # the episode starts
-    full_flops = None
+    for _ in range(args.warmup):  # untimed: the process's first forwards are slow (allocator, kernels)
+        _forward(model, make_compressor(None), [data["agent"][0], data["wrist"][0]], instruction, data["proprio"][0])
     for i in range(n):
         images = [data["agent"][i], data["wrist"][i]]
         for name, spec in specs.items():
             ms, st = _forward(model, compressors[name], images, instruction, data["proprio"][i])
             compressors[name].observe_actions(data["actions"][i])
             flops = query_flops(model, compressors[name], spec, st, n_instr)
-            if name == "full":
-                full_flops = flops
             r = rows[name]
             r["ms"].append(ms)
             r["flops"].append(flops)
@@ -180,9 +179,10 @@ def run_consecutive(model: Any, args: Any, label: str) -> dict[str, Any]:
         fsteady = row["flops_percent_steady"] if row["flops_percent_steady"] is not None else float("nan")
         print(f"{name:<34}{row['speedup_first']:>7.2f}x{steady:>8.2f}x{row['flops_percent_first']:>13.1f}%"
               f"{fsteady:>14.1f}%{row['own_percent_steady']:>6.2f}%{row['state_bytes_max'] / 2**20:>9.1f}")
-    print(f"\n{label}; {n} consecutive queries ({STRIDE} env steps apart) of {SUITE} task {TASK}, fixed actions; one pass, "
+    print(f"\n{label}; {n} consecutive queries ({STRIDE} env steps apart) of {SUITE} task {TASK}, fixed actions; "
+          f"{args.warmup} untimed warm-up forward(s), then one pass, "
           "queries interleaved across configurations; speed-up = full / config at the same query (first query; "
           "steady = median over queries 2..N); FLOPs include the vision towers.")
-    return {"rows": out_rows, "queries": n, "stride_env_steps": STRIDE, "suite": SUITE, "task": TASK,
+    return {"rows": out_rows, "queries": n, "warmup": args.warmup, "stride_env_steps": STRIDE, "suite": SUITE, "task": TASK,
             "init_state": INIT, "seed": SEED, "instruction": instruction, "actions": "fixed (fixed_action)",
             "frames_file": str(args.frames)}
