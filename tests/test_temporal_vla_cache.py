@@ -167,6 +167,26 @@ def test_reset_and_a_new_prompt_start_a_fresh_full_query(model) -> None:
     assert model.last_stats.info == {"fresh": True}
 
 
+def test_a_forward_that_failed_midway_is_not_reused(model) -> None:
+    x = inputs(model)
+    team_vla.compress(model, OPTIONS)
+    model.forward_tokens(**x)
+    c = model.compressor
+    broken = c.after_attention
+
+    def fail(layer, probs, state):
+        if layer == 3:
+            raise RuntimeError("interrupted")
+        broken(layer, probs, state)
+
+    c.after_attention = fail
+    with pytest.raises(RuntimeError, match="interrupted"):
+        model.forward_tokens(**x)
+    c.after_attention = broken
+    model.forward_tokens(**x)
+    assert model.last_stats.info == {"fresh": True}
+
+
 def test_batch_above_one_is_refused_with_a_clear_error(model) -> None:
     team_vla.compress(model, OPTIONS)
     with pytest.raises(ValueError, match="one episode's state.*batch size 2.*RowwiseCompressor"):

@@ -190,6 +190,7 @@ class VLACacheCompressor(Compressor):
         self._reusable: Tensor = torch.zeros(0, dtype=torch.long)
         self._removed = 0
         self._extended: set[int] = set()
+        self._complete = False  # the last forward reached end(): its cache and maps are whole
 
     @property
     def holds_episode_state(self) -> bool:
@@ -209,8 +210,8 @@ class VLACacheCompressor(Compressor):
         self._reusable = torch.zeros(0, dtype=torch.long)
         prompt = layout.mask(Role.TEMPLATE, Role.INSTRUCTION)[0]
         signature = (layout.roles[0].clone(), state.hidden[0, prompt].clone())  # same roles and prompt words
-        fresh = not self._same_sequence(signature)
-        self._signature = signature
+        fresh = not (self._complete and self._same_sequence(signature))
+        self._signature, self._complete = signature, False
         v, p = layout.num_views, layout.grid * layout.grid
         self._patch_pos = _patch_positions(state, v, p)
         info: dict[str, object] = {"fresh": fresh}
@@ -290,6 +291,7 @@ class VLACacheCompressor(Compressor):
             self._next_relevance = m[slot_of[self._patch_pos]].cpu()  # (V, P); every patch is a key
 
     def end(self, state: SequenceState) -> None:
+        self._complete = True
         self._prev_frames = self._frames_now
         self._entropies = [self._next_entropies[i] for i in range(self._depth)]
         self._relevance = self._next_relevance
