@@ -34,8 +34,12 @@ CASES = {
 }
 
 
+#: methods with per-episode state: two-query episodes in test_temporal_libero.py
+TEMPORAL = ["vla_cache", "specprune"]
+
+
 def test_every_registered_method_has_a_case() -> None:
-    assert sorted([*CASES, "none"]) == sorted(team_vla.methods.available())
+    assert sorted([*CASES, "none", *TEMPORAL]) == sorted(team_vla.methods.available())
 
 
 DRIVER = """
