@@ -18,7 +18,7 @@ layers are inside the backbone time) as % of the full forward.
     python benchmarks/methods_speedup.py --json results/methods_speedup.json        # 7B, bf16, CPU
     python benchmarks/methods_speedup.py --config tiny --repeats 2 --warmup 1       # smoke run
 
-Consecutive-query mode (``--consecutive N``, see ``temporal_queries.py``): the temporal
+Consecutive-query mode (``--consecutive N``, see ``team_vla.bench.consecutive``): the temporal
 methods (VLA-Cache, SpecPrune-VLA) and TEAM on N query frames of a real LIBERO episode, each
 configuration keeping its own per-episode state across the sequence:
 
@@ -105,7 +105,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
           flush=True)
     label = f"{args.config} ({depth} layers{', truncated' if args.layers else ''}), {args.dtype}, {device}"
     if args.consecutive is not None:
-        from temporal_queries import run_consecutive  # noqa: PLC0415
+        from team_vla.bench.consecutive import run_consecutive  # noqa: PLC0415
 
         result = {"benchmark": "methods_speedup_consecutive", "model": args.config, "layers": depth,
                   "truncated": args.layers is not None, "dtype": args.dtype, "device": str(device),

@@ -30,6 +30,7 @@ import torch
 
 from team_vla import TeamConfig
 from team_vla.bench.flops import team_method_flops, trace_flops
+from team_vla.bench.harness import team_configs
 from team_vla.compress.api import make_compressor, make_options
 
 UNNORM = "libero_spatial_no_noops"
@@ -111,8 +112,6 @@ def query_flops(model: Any, compressor: Any, spec: Any, stats: Any, n_instr: int
 
 
 def run_consecutive(model: Any, args: Any, label: str) -> dict[str, Any]:
-    from team_speedup import configs as team_configs  # noqa: PLC0415 - benchmarks/ is on sys.path
-
     depth = model.config.text.num_hidden_layers
     data = load_queries(Path(args.frames), args.consecutive)
     n = args.consecutive
