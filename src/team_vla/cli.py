@@ -167,10 +167,16 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--dtype", default=None, help="bfloat16 (checkpoint default), float32 (random default), float16")
     ev.add_argument("--unnorm-key", default=None, help="action statistics key (default: <suite>_no_noops)")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from team_vla.eval.distributed import add_ray_arguments
+
+    add_ray_arguments(ev)  # --ray, --workers, --cpus-per-worker, --gpus-per-worker (docs/ray.md)
     ev.set_defaults(func=cmd_eval)
 
     rep = sub.add_parser("report", help="success rate, latency and kept tokens per task and suite")
-    rep.add_argument("--db", default=DEFAULT_DB, help=f"SQLite results file (default {DEFAULT_DB})")
+    rep.add_argument(
+        "--db", action="append", default=None,
+        help=f"SQLite results file (default {DEFAULT_DB}); repeat to merge the files of separate shard runs",
+    )
     rep.add_argument("--json", action="store_true", help="print JSON instead of tables")
     rep.set_defaults(func=cmd_report)
 
@@ -193,10 +199,11 @@ EXTRA_SUBCOMMANDS: list[Callable[[Any], None]] = []
 
 
 # ---------------------------------------------------------------------- eval
-def _check_device(device: str) -> None:
+def _check_device(device: str, here: bool = True) -> None:
+    """``here``: the model runs in this process (with --ray it runs on the workers' devices)."""
     if not re.fullmatch(r"cpu|cuda(:\d+)?|mps", device):
         raise CliError(f"--device {device!r}: expected cpu, cuda, cuda:N or mps")
-    if device.startswith("cuda"):
+    if here and device.startswith("cuda"):
         import torch
 
         if not torch.cuda.is_available():
@@ -246,7 +253,10 @@ def validate_eval_args(args: argparse.Namespace) -> Any:
         raise CliError("--video-all needs --video-dir")
     if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
         raise CliError(f"--dtype {args.dtype!r}: expected bfloat16, float32 or float16")
-    _check_device(args.device)
+    from team_vla.eval.distributed import check_ray_args
+
+    check_ray_args(args)
+    _check_device(args.device, here=getattr(args, "ray", None) is None)
     if getattr(args, "server", None) is not None:
         from team_vla.serve.client import check_eval_server_args
 
@@ -269,6 +279,10 @@ def _log(msg: str) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    if getattr(args, "ray", None) is not None:  # the same run on Ray actors (docs/ray.md)
+        from team_vla.eval.distributed import cmd_eval_ray
+
+        return cmd_eval_ray(args)
     import team_vla
     from team_vla.eval.interrupts import deferred_interrupts
     from team_vla.eval.libero_env import list_tasks
@@ -344,13 +358,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------- report
 def cmd_report(args: argparse.Namespace) -> int:
-    from team_vla.eval.report import format_report, summarize
-    from team_vla.eval.store import ResultStore
+    from team_vla.eval.report import format_report, open_results, summarize
 
-    path = Path(args.db).expanduser()
-    if not path.is_file():
-        raise CliError(f"--db {path}: results database not found")
-    store = ResultStore(path, readonly=True)
+    paths = [Path(p).expanduser() for p in (args.db or [DEFAULT_DB])]
+    for path in paths:
+        if not path.is_file():
+            raise CliError(f"--db {path}: results database not found")
+    store = open_results(paths)
     try:
         summary = summarize(store)
     finally:

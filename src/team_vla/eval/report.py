@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import Any, Sequence
 
-from team_vla.eval.store import ResultStore, latency_stats
+from team_vla.eval.store import MergedResults, ResultStore, latency_stats
 
 
 @dataclass
@@ -64,7 +65,15 @@ def _aggregate(rows: list[Any]) -> Aggregate:
     )
 
 
-def summarize(store: ResultStore) -> dict[str, Any]:
+def open_results(paths: Sequence[str | Path]) -> ResultStore | MergedResults:
+    """One results file read-only, or several read as one (shard runs of the same run key
+    written to separate files; an episode finished in two files is a :class:`StoreError`)."""
+    if len(paths) == 1:
+        return ResultStore(paths[0], readonly=True)
+    return MergedResults(paths)
+
+
+def summarize(store: ResultStore | MergedResults) -> dict[str, Any]:
     """A JSON-ready summary: one entry per run, with per-task and whole-suite aggregates."""
     out: list[dict[str, Any]] = []
     for run in store.runs():
@@ -102,7 +111,7 @@ def summarize(store: ResultStore) -> dict[str, Any]:
                 "tasks": task_entries,
             }
         )
-    return {"database": str(store.path), "runs": out}
+    return {"database": str(store.path), "databases": [str(p) for p in getattr(store, "paths", [store.path])], "runs": out}
 
 
 def _agg_dict(agg: Aggregate) -> dict[str, Any]:

@@ -273,11 +273,17 @@ class ResultStore:
         version: str,
         device: str | None = None,
         dtype: str | None = None,
+        host: str | None = None,
+        pid: int | None = None,
     ) -> bool:
         """Record that an episode starts. False if it is already finished (then skip it).
 
         A ``started`` row left by an interrupted attempt is taken over (``attempts`` + 1).
+        ``host`` / ``pid``: the process that runs the episode (default: this one; a Ray
+        driver names the worker it sends the episode to).
         """
+        host = socket.gethostname() if host is None else host
+        pid = os.getpid() if pid is None else int(pid)
         with self._tx():
             row = self.conn.execute(
                 "SELECT status FROM episodes WHERE run_key=? AND task_id=? AND trial=?", (run.key, task_id, trial)
@@ -304,8 +310,8 @@ class ResultStore:
                         version,
                         device,
                         dtype,
-                        socket.gethostname(),
-                        os.getpid(),
+                        host,
+                        pid,
                         now_utc(),
                     ),
                 )
@@ -313,7 +319,7 @@ class ResultStore:
                 self.conn.execute(
                     "UPDATE episodes SET attempts=attempts+1, seed=?, started_at=?, pid=?, host=?, device=?, dtype=? "
                     "WHERE run_key=? AND task_id=? AND trial=? AND status='started'",
-                    (seed, now_utc(), os.getpid(), socket.gethostname(), device, dtype, run.key, task_id, trial),
+                    (seed, now_utc(), pid, host, device, dtype, run.key, task_id, trial),
                 )
         return True
 
@@ -336,10 +342,11 @@ class ResultStore:
         """Store an episode's outcome; False if another process already finished it.
 
         ``error``: the exception the episode raised; it is stored (type and message) and the
-        episode counts as a failure whatever ``success`` says.
+        episode counts as a failure whatever ``success`` says. An error that stands for
+        another process's exception names the original type in its ``error_type`` attribute.
         """
         lat = latency_stats(latencies_ms)
-        error_type = None if error is None else type(error).__name__
+        error_type = None if error is None else str(getattr(error, "error_type", None) or type(error).__name__)
         error_message = None if error is None else (str(error) or repr(error))[:2000]
         if error is not None:
             success = False
@@ -388,6 +395,84 @@ class ResultStore:
         if clauses:
             sql += " WHERE " + " AND ".join(clauses)
         return self.conn.execute(sql + " ORDER BY run_key, task_id, trial", args).fetchall()
+
+
+class MergedResults:
+    """Several results files read as one (``team-vla report --db A --db B``), read-only.
+
+    Shard runs of one run key written to separate files (a file per machine or cluster:
+    SQLite must not be shared over a network file system) are summed here. An episode key
+    (run, task, trial) finished in two files is an error, never a double count; a
+    ``started`` row is dropped where another file has that episode finished (the attempt
+    that was cut short was rerun elsewhere). Runs present in several files are one run
+    (the key is their identity); the earliest registration's labels are kept.
+    """
+
+    def __init__(self, paths: Iterable[str | Path], timeout_s: float = 60.0) -> None:
+        self.paths = [Path(p).expanduser() for p in paths]
+        if not self.paths:
+            raise ValueError("give at least one results database (--db)")
+        seen: dict[Path, Path] = {}
+        for p in self.paths:
+            real = p.resolve()
+            if real in seen:
+                raise ValueError(f"--db {p} is given twice (as {seen[real]} too)")
+            seen[real] = p
+        self.path = ", ".join(str(p) for p in self.paths)
+        self.stores: list[ResultStore] = []
+        try:
+            for p in self.paths:
+                self.stores.append(ResultStore(p, timeout_s=timeout_s, readonly=True))
+            self._runs, self._episodes = self._merge()
+        except BaseException:
+            self.close()
+            raise
+
+    def _merge(self) -> tuple[list[sqlite3.Row], list[sqlite3.Row]]:
+        runs: dict[str, sqlite3.Row] = {}
+        for store in self.stores:
+            for r in store.runs():
+                key = r["run_key"]
+                if key not in runs or (r["created_at"], key) < (runs[key]["created_at"], key):
+                    runs[key] = r
+        finished: dict[tuple[str, int, int], tuple[sqlite3.Row, Path]] = {}
+        started: dict[tuple[str, int, int], sqlite3.Row] = {}
+        for store in self.stores:
+            for r in store.episodes():
+                key = (r["run_key"], int(r["task_id"]), int(r["trial"]))
+                if r["status"] != "finished":
+                    started.setdefault(key, r)
+                    continue
+                if key in finished:
+                    raise StoreError(
+                        f"run {key[0]} task {key[1]} trial {key[2]} is finished in both {finished[key][1]} and "
+                        f"{store.path}: these files overlap (the same shard run twice?); merge disjoint shards only"
+                    )
+                finished[key] = (r, store.path)
+        rows = [r for r, _ in finished.values()] + [r for k, r in started.items() if k not in finished]
+        rows.sort(key=lambda r: (r["run_key"], int(r["task_id"]), int(r["trial"])))
+        ordered_runs = sorted(runs.values(), key=lambda r: (r["created_at"], r["run_key"]))
+        return ordered_runs, rows
+
+    def runs(self) -> list[sqlite3.Row]:
+        return list(self._runs)
+
+    def episodes(self, run_key: str | None = None, status: str | None = None) -> list[sqlite3.Row]:
+        return [
+            r
+            for r in self._episodes
+            if (run_key is None or r["run_key"] == run_key) and (status is None or r["status"] == status)
+        ]
+
+    def close(self) -> None:
+        for store in self.stores:
+            store.close()
+
+    def __enter__(self) -> "MergedResults":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class _Transaction:

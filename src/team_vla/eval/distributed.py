@@ -1,0 +1,630 @@
+"""``team-vla eval --ray``: the same evaluation run by Ray actors, one driver writing one store.
+
+The driver plans exactly as :func:`team_vla.eval.runner.run_eval` does (same run key, same
+per-episode seeds, same resume rule) and is the only writer of the results file: it marks
+an episode ``started`` when it sends it to an actor and ``finished`` when the actor's
+result comes back, so "every episode exactly once" and resume hold as in a local run.
+
+Each actor (:class:`EpisodeWorker`) builds its policy once (a model on its own CPU/GPU, or
+a :class:`~team_vla.serve.client.PolicyClient` to a served one) and keeps the LIBERO env
+of its current task between episodes; the driver prefers to send an actor more trials of
+the task whose env it holds.
+
+Faults:
+
+* an actor that dies mid-episode (killed, out of memory, its node lost: ``RayActorError``,
+  ``WorkerCrashedError``) is replaced by a new actor and its episode is sent again (its
+  ``attempts`` goes up); an episode that took its worker down
+  :data:`MAX_WORKER_DEATHS` times is stored as a failure with a ``WorkerDied`` error;
+* an episode that raises inside the actor is a failure stored with its error, as locally;
+* an :class:`~team_vla.eval.rollout.AbortRun` in an actor (the policy server is gone) and
+  Ctrl-C / SIGTERM stop the run; the episodes in flight stay ``started`` and are rerun
+  when the same command is run again, as is everything a killed driver left.
+
+Ray is optional (``pip install 'team-vla[ray]'``); nothing here imports it at module import.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import functools
+import logging
+import os
+import socket
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from team_vla.eval.interrupts import checkpoint
+from team_vla.eval.rollout import AbortRun, EpisodeResult
+from team_vla.eval.store import EpisodeKey
+
+RAY_INSTALL_HINT = "pip install 'team-vla[ray]' (or: pip install 'ray>=2.40,<3')"
+#: an episode whose worker died this many times is stored as a failure (error ``WorkerDied``)
+MAX_WORKER_DEATHS = 3
+#: object store of a local cluster started by ``--ray`` (results are a few kB per episode)
+LOCAL_OBJECT_STORE_MB = 256
+#: seconds between two looks at Ctrl-C while waiting for workers
+POLL_S = 0.5
+
+
+class RayUnavailable(RuntimeError):
+    """Ray is not installed (or does not import); the message says how to install it."""
+
+
+class EpisodeAborted(AbortRun, RuntimeError):
+    """An actor's episode hit an :class:`AbortRun` error (e.g. the policy server is gone)."""
+
+
+class WorkerError(Exception):
+    """An episode's error raised in an actor, standing for that exception in the store.
+
+    ``error_type`` is the original exception's class name (stored as ``error_type``).
+    """
+
+    def __init__(self, error_type: str, message: str) -> None:
+        super().__init__(message)
+        self.error_type = error_type
+
+
+class WorkerStartError(RuntimeError):
+    """An actor could not be started (its ``__init__`` raised, or it disagrees with the others)."""
+
+
+def import_ray() -> Any:
+    """The ``ray`` module, or :class:`RayUnavailable` saying how to install it."""
+    try:
+        import ray
+    except ImportError as err:
+        raise RayUnavailable(f"--ray needs Ray, which is not installed ({err}): {RAY_INSTALL_HINT}") from err
+    return ray
+
+
+# ---------------------------------------------------------------------- the actor
+@dataclass(frozen=True)
+class WorkerHello:
+    """What an actor says once it is ready: where it runs and what it evaluates."""
+
+    host: str
+    pid: int
+    info: Any  # the policy's PolicyInfo (part of the run key)
+    simulator: dict[str, str]  # the actor's simulator versions (part of the run key)
+    tasks: tuple[tuple[str, str], ...]  # (name, instruction) per task of the suite
+    version: str  # team_vla.__version__ on the actor
+
+
+@dataclass
+class WorkerOutcome:
+    """One episode as an actor ran it (the driver stores it)."""
+
+    result: EpisodeResult | None
+    error_type: str | None = None
+    error_message: str | None = None
+    aborted: str | None = None  # an AbortRun's "Type: message": the run stops, the episode is rerun
+    actions: list[np.ndarray] = field(default_factory=list)  # every chunk the policy answered
+
+
+class _RecordingPolicy:
+    """The actor's policy with every answered chunk kept (returned with the episode)."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+        self.chunks: list[np.ndarray] = []
+
+    def __getattr__(self, name: str) -> Any:  # info, action_transform, ...
+        return getattr(self.policy, name)
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def query(self, inputs: Any, instruction: str) -> Any:
+        q = self.policy.query(inputs, instruction)
+        self.chunks.append(np.array(q.actions, copy=True))
+        return q
+
+
+class EpisodeWorker:
+    """A Ray actor's state: its policy, the suite's tasks and the env of its current task.
+
+    ``make_policy`` is called once, here, on the actor's node (a model loaded on the GPU
+    Ray gave it, or a client of a served policy).
+    """
+
+    def __init__(self, suite: str, make_policy: Callable[[], Any]) -> None:
+        from team_vla.eval.libero_env import list_tasks
+
+        self.suite = suite
+        self.tasks = list_tasks(suite)
+        self.policy = make_policy()
+        self.env: Any = None
+        self.env_task: int | None = None
+        self._init_states: dict[int, np.ndarray] = {}
+
+    def hello(self) -> WorkerHello:
+        import team_vla
+        from team_vla.eval.libero_env import simulator_versions
+
+        return WorkerHello(
+            host=socket.gethostname(),
+            pid=os.getpid(),
+            info=self.policy.info,
+            simulator=simulator_versions(),
+            tasks=tuple((t.name, t.language) for t in self.tasks),
+            version=team_vla.__version__,
+        )
+
+    def _close_env(self) -> None:
+        from team_vla.eval.libero_env import close_env
+
+        if self.env is not None:
+            close_env(self.env)
+        self.env, self.env_task = None, None
+
+    def run(self, task_id: int, trial: int, seed: int, max_steps: int) -> WorkerOutcome:
+        """One episode, as the local runner runs it (an error is the episode's failure)."""
+        from team_vla.eval.libero_env import load_init_states, make_env
+        from team_vla.eval.rollout import EpisodeFailed, run_episode
+
+        task = self.tasks[task_id]
+        if task_id not in self._init_states:  # an error here stops the run, as locally
+            self._init_states[task_id] = load_init_states(task)
+        policy = _RecordingPolicy(self.policy)
+        error: Exception | None = None
+        try:
+            if self.env_task != task_id:
+                self._close_env()
+                self.env, self.env_task = make_env(task), task_id
+            result = run_episode(
+                self.env, policy, task.language, self._init_states[task_id][trial], seed=seed, max_steps=max_steps
+            )
+        except EpisodeFailed as failed:
+            result, error = failed.result, failed.cause
+        except AbortRun as err:
+            return WorkerOutcome(None, aborted=f"{type(err).__name__}: {err}", actions=policy.chunks)
+        except Exception as err:  # noqa: BLE001 - env creation failed: this episode's failure
+            result, error = EpisodeResult(success=False, steps=0), err
+        if error is not None:
+            self._close_env()  # its state is unknown now: the next episode gets a new one
+            return WorkerOutcome(
+                result, type(error).__name__, (str(error) or repr(error))[:2000], actions=policy.chunks
+            )
+        return WorkerOutcome(result, actions=policy.chunks)
+
+    def close(self) -> None:
+        self._close_env()
+
+
+# ---------------------------------------------------------------------- the driver
+@dataclass(frozen=True)
+class RayOptions:
+    """How many actors, each asking Ray for these resources."""
+
+    workers: int | None = None  # None: as many as the cluster's resources hold
+    cpus_per_worker: float = 1.0
+    gpus_per_worker: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.workers is not None and self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if not self.cpus_per_worker > 0:
+            raise ValueError(f"cpus_per_worker must be > 0, got {self.cpus_per_worker}")
+        if not self.gpus_per_worker >= 0:
+            raise ValueError(f"gpus_per_worker must be >= 0, got {self.gpus_per_worker}")
+
+
+def worker_count(options: RayOptions, resources: dict[str, float], episodes: int) -> int:
+    """Actors to start: ``options.workers`` or what the cluster holds, at most one per episode.
+
+    Raises ValueError when not even one actor fits the cluster's resources.
+    """
+    cpus, gpus = float(resources.get("CPU", 0.0)), float(resources.get("GPU", 0.0))
+    if options.cpus_per_worker > cpus or options.gpus_per_worker > gpus:
+        raise ValueError(
+            f"one worker asks for {options.cpus_per_worker:g} CPU and {options.gpus_per_worker:g} GPU; "
+            f"the Ray cluster has {cpus:g} CPU and {gpus:g} GPU in all"
+        )
+    fits = int(cpus // options.cpus_per_worker)
+    if options.gpus_per_worker > 0:
+        fits = min(fits, int(gpus // options.gpus_per_worker))
+    n = options.workers if options.workers is not None else max(1, fits)
+    return max(1, min(n, episodes))
+
+
+@dataclass(eq=False)
+class _Slot:
+    """One actor as the driver sees it."""
+
+    actor: Any
+    hello: WorkerHello | None = None
+    busy: bool = False
+    task_id: int | None = None  # the task whose env it holds (the last one it ran)
+
+
+class _Pending:
+    """Episodes to send, task-major; an actor gets more of its own task when there are."""
+
+    def __init__(self, episodes: Sequence[EpisodeKey]) -> None:
+        self.by_task: dict[int, collections.deque[EpisodeKey]] = {}
+        for e in episodes:
+            self.by_task.setdefault(e.task_id, collections.deque()).append(e)
+
+    def __len__(self) -> int:
+        return sum(len(q) for q in self.by_task.values())
+
+    def take(self, prefer_task: int | None) -> EpisodeKey | None:
+        if prefer_task is not None and self.by_task.get(prefer_task):
+            return self.by_task[prefer_task].popleft()
+        for q in self.by_task.values():
+            if q:
+                return q.popleft()
+        return None
+
+    def put_back(self, e: EpisodeKey) -> None:
+        self.by_task.setdefault(e.task_id, collections.deque()).appendleft(e)
+
+
+def _describe(hello: WorkerHello) -> str:
+    return f"worker pid {hello.pid} on {hello.host}"
+
+
+class _Pool:
+    """The actors: start, replace a dead one, check that they all evaluate the same thing."""
+
+    def __init__(self, ray: Any, suite: str, make_policy: Callable[[], Any], options: RayOptions, limit: int) -> None:
+        self.ray = ray
+        self.limit = limit  # actors started in all, replacements included
+        self.started = 0
+        self.suite = suite
+        self.make_policy = make_policy
+        self.actor_class = ray.remote(EpisodeWorker).options(
+            num_cpus=options.cpus_per_worker, num_gpus=options.gpus_per_worker, max_restarts=0, max_task_retries=0
+        )
+        self.slots: list[_Slot] = []
+        self.hello_refs: dict[Any, _Slot] = {}
+        self.reference: WorkerHello | None = None
+
+    def start(self) -> _Slot:
+        if self.started >= self.limit:
+            raise WorkerStartError(f"Ray workers keep dying ({self.started} started in all): stopping")
+        self.started += 1
+        slot = _Slot(self.actor_class.remote(self.suite, self.make_policy))
+        self.slots.append(slot)
+        self.hello_refs[slot.actor.hello.remote()] = slot
+        return slot
+
+    def remove(self, slot: _Slot) -> None:
+        if slot in self.slots:
+            self.slots.remove(slot)
+        for ref, s in list(self.hello_refs.items()):
+            if s is slot:
+                del self.hello_refs[ref]
+        try:
+            self.ray.kill(slot.actor, no_restart=True)
+        except Exception:  # noqa: BLE001 - an actor that is gone already
+            pass
+
+    def accept(self, slot: _Slot, hello: WorkerHello, version: str) -> None:
+        """Record an actor's hello; WorkerStartError if it would evaluate something else."""
+        if hello.version != version:
+            raise WorkerStartError(f"{_describe(hello)} has team-vla {hello.version}, the driver {version}")
+        ref = self.reference
+        if ref is not None:
+            for what, mine, theirs in (
+                ("policy", ref.info, hello.info),
+                ("simulator versions", ref.simulator, hello.simulator),
+                ("tasks", ref.tasks, hello.tasks),
+            ):
+                if mine != theirs:
+                    raise WorkerStartError(
+                        f"{_describe(hello)} has other {what} than {_describe(ref)}: {theirs!r} vs {mine!r}"
+                    )
+        else:
+            self.reference = hello
+        slot.hello = hello
+
+    def idle(self) -> list[_Slot]:
+        return [s for s in self.slots if s.hello is not None and not s.busy]
+
+    def close(self) -> None:
+        for slot in list(self.slots):
+            self.remove(slot)
+
+
+def _actor_died(ray: Any) -> tuple[type[BaseException], ...]:
+    return (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError)
+
+
+def run_eval_ray(
+    plan: Any,
+    make_policy: Callable[[], Any],
+    store: Any,
+    *,
+    version: str,
+    options: RayOptions = RayOptions(),
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+    on_episode: Callable[[EpisodeKey, WorkerOutcome], None] | None = None,
+) -> Any:
+    """Run the plan's unfinished episodes on Ray actors; store each as it comes back.
+
+    Ray must be initialised (:func:`connect`). ``make_policy`` is a picklable callable
+    that builds the policy on an actor. ``on_episode(key, outcome)`` is called after each
+    episode is stored (the outcome carries the answered action chunks). Returns the
+    :class:`~team_vla.eval.runner.EvalOutcome`, as :func:`~team_vla.eval.runner.run_eval`.
+    """
+    from team_vla.eval.protocol import episode_seed
+    from team_vla.eval.runner import EvalOutcome, _progress, run_spec_for
+
+    ray = import_ray()
+    say = log or (lambda msg: None)
+    wanted = plan.episodes()
+    n = worker_count(options, ray.cluster_resources(), len(wanted))
+    pool = _Pool(ray, plan.suite, make_policy, options, limit=4 * n + MAX_WORKER_DEATHS)
+    died = _actor_died(ray)
+    deaths: collections.Counter[EpisodeKey] = collections.Counter()
+    bar = None
+    try:
+        for _ in range(n):
+            pool.start()
+        # the first hello gives the run's identity (policy + the workers' simulator)
+        while pool.reference is None:
+            _handle_hello(pool, ray, died, version, say, block=True)
+        info = pool.reference.info
+        run = run_spec_for(plan, info, pool.reference.simulator)
+        store.ensure_run(run, version)
+        done = store.finished(run.key)
+        todo = [e for e in wanted if e not in done]
+        wanted_set = set(wanted)
+        prior = [
+            bool(r["success"])
+            for r in store.episodes(run.key, status="finished")
+            if EpisodeKey(r["task_id"], r["trial"]) in wanted_set
+        ]
+        successes, finished_count = sum(prior), len(prior)
+        say(
+            f"run {run.key}: {plan.suite}, method {info.method}, model {info.model_id}, max_steps {run.max_steps}; "
+            f"{len(wanted)} episode(s) in this shard, {len(wanted) - len(todo)} already finished; "
+            f"{min(n, len(todo))} Ray worker(s)"
+        )
+        for slot in pool.slots[max(1, len(todo)):]:  # more actors than episodes left
+            pool.remove(slot)
+        bar = _progress(len(wanted), len(wanted) - len(todo), progress)
+
+        def show() -> None:
+            if finished_count:
+                bar.set_postfix_str(f"success {successes}/{finished_count} = {100 * successes / finished_count:.1f}%")
+
+        show()
+        pending = _Pending(todo)
+        in_flight: dict[Any, tuple[_Slot, EpisodeKey]] = {}
+        ran = errors = 0
+        names = pool.reference.tasks
+        while len(pending) or in_flight:
+            for slot in pool.idle():
+                e = pending.take(slot.task_id)
+                if e is None:
+                    break
+                seed = episode_seed(plan.seed, plan.suite, e.task_id, e.trial)
+                name, instruction = names[e.task_id]
+                assert slot.hello is not None
+                if not store.mark_started(
+                    run, task_id=e.task_id, task_name=name, instruction=instruction, trial=e.trial, seed=seed,
+                    version=version, device=info.device, dtype=info.dtype, host=slot.hello.host, pid=slot.hello.pid,
+                ):
+                    continue  # another process finished it meanwhile
+                ref = slot.actor.run.remote(e.task_id, e.trial, seed, run.max_steps)
+                in_flight[ref] = (slot, e)
+                slot.busy, slot.task_id = True, e.task_id
+            if not in_flight and not pool.hello_refs:
+                if len(pending):
+                    raise WorkerStartError("no Ray worker is left to run the remaining episodes")
+                break
+            ready, _ = ray.wait(list(in_flight) + list(pool.hello_refs), num_returns=1, timeout=POLL_S)
+            checkpoint()  # Ctrl-C / SIGTERM: stop here; episodes in flight stay 'started'
+            for ref in ready:
+                if ref in pool.hello_refs:
+                    _handle_hello(pool, ray, died, version, say, block=False, ref=ref)
+                    continue
+                slot, e = in_flight.pop(ref)
+                slot.busy = False
+                try:
+                    outcome: WorkerOutcome = ray.get(ref)
+                except died as err:
+                    deaths[e] += 1
+                    where = _describe(slot.hello) if slot.hello else "a worker"
+                    say(f"{where} died running task {e.task_id} trial {e.trial} ({type(err).__name__}); replacing it")
+                    pool.remove(slot)
+                    pool.start()
+                    if deaths[e] < MAX_WORKER_DEATHS:
+                        pending.put_back(e)
+                        continue
+                    first_line = (str(err).strip().splitlines() or [type(err).__name__])[0]
+                    outcome = WorkerOutcome(
+                        EpisodeResult(success=False, steps=0), "WorkerDied",
+                        f"its Ray worker died {deaths[e]} times ({type(err).__name__}: {first_line})",
+                    )
+                if outcome.aborted is not None:
+                    raise EpisodeAborted(outcome.aborted)
+                assert outcome.result is not None
+                result = outcome.result
+                error = None if outcome.error_type is None else WorkerError(outcome.error_type, outcome.error_message or "")
+                if error is not None:
+                    errors += 1
+                    say(f"episode task {e.task_id} trial {e.trial} failed with {outcome.error_type}: {error}")
+                if store.mark_finished(
+                    run.key, task_id=e.task_id, trial=e.trial, success=result.success, steps=result.steps,
+                    latencies_ms=result.latencies_ms, kept_stage1=result.kept_stage1, kept_stage2=result.kept_stage2,
+                    timings_ms=result.timings_ms, wall_s=result.wall_s, error=error,
+                ):
+                    ran += 1
+                    finished_count += 1
+                    successes += int(result.success and error is None)
+                if on_episode is not None:
+                    on_episode(e, outcome)
+                bar.update(1)
+                show()
+        return EvalOutcome(run.key, len(wanted), len(wanted) - len(todo), ran, successes, errors)
+    finally:
+        if bar is not None:
+            bar.close()
+        pool.close()
+
+
+def _handle_hello(
+    pool: _Pool, ray: Any, died: tuple[type[BaseException], ...], version: str, say: Callable[[str], None],
+    *, block: bool, ref: Any = None,
+) -> None:
+    """Take one actor's hello (waiting for one if ``block``); replace an actor that died starting."""
+    if ref is None:
+        if not pool.hello_refs:
+            raise WorkerStartError("no Ray worker could be started")
+        ready, _ = ray.wait(list(pool.hello_refs), num_returns=1, timeout=POLL_S if block else 0)
+        checkpoint()
+        if not ready:
+            return
+        ref = ready[0]
+    slot = pool.hello_refs.pop(ref)
+    try:
+        hello = ray.get(ref)
+    except died as err:
+        if getattr(err, "actor_init_failed", False):  # its __init__ raised: the same on every actor
+            cause = str(err).strip().splitlines()
+            raise WorkerStartError(f"a Ray worker could not start: {cause[-1] if cause else type(err).__name__}") from err
+        say(f"a Ray worker died while starting ({type(err).__name__}); starting another")
+        pool.remove(slot)
+        pool.start()
+        return
+    pool.accept(slot, hello, version)
+
+
+# ---------------------------------------------------------------------- connecting
+def connect(ray: Any, address: str | None) -> bool:
+    """Initialise Ray unless it is already; returns True if this call did (then shut it down).
+
+    ``address`` None or ``"local"``: start a local cluster on this machine (no dashboard,
+    a small object store, no usage statistics sent); ``"auto"``: the cluster this
+    machine belongs to (``ray start``); otherwise ``HOST:PORT`` of a head node or a
+    ``ray://HOST:10001`` client address.
+    """
+    if ray.is_initialized():
+        return False
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network calls of our own making
+    common: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
+    if address in (None, "local"):
+        ray.init(include_dashboard=False, object_store_memory=LOCAL_OBJECT_STORE_MB * 1024**2, **common)
+    else:
+        ray.init(address=address, **common)
+    return True
+
+
+# ---------------------------------------------------------------------- the command line
+def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--ray [auto|ADDRESS]``, ``--workers``, ``--cpus-per-worker``, ``--gpus-per-worker``."""
+    parser.add_argument(
+        "--ray", nargs="?", const="local", default=None, metavar="auto|ADDRESS",
+        help="run the episodes on Ray actors: alone, a local cluster on this machine; 'auto', the cluster this "
+        "machine belongs to; or a head node's HOST:PORT (needs the 'ray' extra; see docs/ray.md)",
+    )
+    parser.add_argument("--workers", type=int, default=None, help="with --ray: actors (default: as many as fit)")
+    parser.add_argument("--cpus-per-worker", type=float, default=None, help="with --ray: CPUs per actor (default 1)")
+    parser.add_argument("--gpus-per-worker", type=float, default=None, help="with --ray: GPUs per actor (default 0)")
+
+
+def check_ray_args(args: argparse.Namespace) -> RayOptions | None:
+    """The actors' options with ``--ray``, None without (then the other Ray options are refused)."""
+    from team_vla.cli import CliError
+
+    flags = {"--workers": "workers", "--cpus-per-worker": "cpus_per_worker", "--gpus-per-worker": "gpus_per_worker"}
+    given = [flag for flag, name in flags.items() if getattr(args, name, None) is not None]
+    if getattr(args, "ray", None) is None:
+        if given:
+            raise CliError(f"{given[0]} only applies with --ray")
+        return None
+    if args.workers is not None and args.workers < 1:
+        raise CliError(f"--workers {args.workers}: expected >= 1")
+    if args.cpus_per_worker is not None and not args.cpus_per_worker > 0:
+        raise CliError(f"--cpus-per-worker {args.cpus_per_worker:g}: expected > 0")
+    if args.gpus_per_worker is not None and not args.gpus_per_worker >= 0:
+        raise CliError(f"--gpus-per-worker {args.gpus_per_worker:g}: expected >= 0")
+    if not args.ray.strip():
+        raise CliError("--ray '': expected nothing, 'auto' or a head node's HOST:PORT")
+    if args.video_dir is not None:
+        raise CliError("--video-dir does not work with --ray (each worker would write on its own node)")
+    return RayOptions(
+        workers=args.workers,
+        cpus_per_worker=1.0 if args.cpus_per_worker is None else args.cpus_per_worker,
+        gpus_per_worker=0.0 if args.gpus_per_worker is None else args.gpus_per_worker,
+    )
+
+
+def policy_factory(args: argparse.Namespace, suite: str) -> Callable[[], Any]:
+    """A picklable callable that builds, on an actor, the policy ``team-vla eval`` would build.
+
+    With ``--server`` the driver asks the server's ``/info`` first (a bad URL, token or
+    method fails here, before any actor starts) and each actor gets its own client.
+    """
+    if args.server is not None:
+        from team_vla.serve.client import remote_policy, remote_policy_from_args
+        from team_vla.serve.server import read_token
+
+        remote_policy_from_args(args, suite)  # CliError now, not in every actor
+        token = read_token(args.token_file) if args.token_file is not None else None
+        return functools.partial(remote_policy, args.server, suite=suite, unnorm_key=args.unnorm_key, token=token)
+    if args.model in ("pi0", "pi05") or (args.random_model or "").startswith("pi0"):
+        from team_vla.eval.pi0_policy import build_pi0_policy
+
+        return functools.partial(
+            build_pi0_policy, suite=suite, model=None if args.model == "oft" else args.model,
+            checkpoint=args.checkpoint, random_model=args.random_model, method=args.method, preset=args.preset,
+            options=args.options, device=args.device, dtype=args.dtype, tokenizer=args.tokenizer,
+        )
+    from team_vla.eval.policy import build_policy
+
+    return functools.partial(
+        build_policy, suite=suite, checkpoint=args.checkpoint, random_model=args.random_model, method=args.method,
+        preset=args.preset, options=args.options, device=args.device, dtype=args.dtype, unnorm_key=args.unnorm_key,
+    )
+
+
+def cmd_eval_ray(args: argparse.Namespace) -> int:
+    """``team-vla eval ... --ray``: validate, connect, run, print the same summary line."""
+    import team_vla
+    from team_vla.cli import PROG, CliError, validate_eval_args
+    from team_vla.eval.interrupts import deferred_interrupts
+    from team_vla.eval.store import ResultStore
+
+    plan = validate_eval_args(args)
+    options = check_ray_args(args)
+    assert options is not None
+    try:
+        ray = import_ray()
+    except RayUnavailable as err:
+        raise CliError(str(err)) from None
+    make_policy = policy_factory(args, plan.suite)
+    store = ResultStore(args.db)
+    try:
+        owns = connect(ray, args.ray)  # before the signal handlers: ray.init sets its own SIGTERM one
+        try:
+            with deferred_interrupts():  # Ctrl-C / SIGTERM stop at the next safe point
+                outcome = run_eval_ray(
+                    plan, make_policy, store, version=team_vla.__version__, options=options,
+                    progress=not args.no_progress, log=lambda msg: print(msg, file=sys.stderr, flush=True),
+                )
+        except (WorkerStartError, EpisodeAborted) as err:
+            raise CliError(f"{err}; finished episodes are stored, rerun the same command to resume") from err
+        finally:
+            if owns:
+                ray.shutdown()
+    finally:
+        store.close()
+    rate = 100 * outcome.successes / outcome.total if outcome.total else 0.0
+    print(
+        f"{plan.suite}: {outcome.successes}/{outcome.total} successful ({rate:.1f}%); ran {outcome.ran}, "
+        f"{outcome.skipped} already done"
+        + (f", {outcome.errors} raised (stored as failures with their errors)" if outcome.errors else "")
+        + f"; run {outcome.run_key} in {args.db} (see: {PROG} report --db {args.db})"
+    )
+    return 0
