@@ -17,6 +17,9 @@ from typing import Any, Callable, Sequence
 
 from team_vla.eval.protocol import DEFAULT_SEED, NUM_INIT_STATES, SUITES
 
+if __name__ == "__main__":  # `python -m team_vla.cli`: one module, so `from team_vla.cli import CliError` matches
+    sys.modules.setdefault("team_vla.cli", sys.modules[__name__])
+
 PROG = "team-vla"
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130

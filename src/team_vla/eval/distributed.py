@@ -133,11 +133,18 @@ class EpisodeWorker:
     Ray gave it, or a client of a served policy).
     """
 
-    def __init__(self, suite: str, make_policy: Callable[[], Any]) -> None:
-        from team_vla.eval.libero_env import list_tasks
+    def __init__(
+        self,
+        suite: str,
+        make_policy: Callable[[], Any],
+        env_factory: Callable[[Any], Any] | None = None,
+        tasks: Sequence[Any] | None = None,
+    ) -> None:
+        from team_vla.eval.libero_env import list_tasks, make_env
 
         self.suite = suite
-        self.tasks = list_tasks(suite)
+        self.tasks = list(tasks) if tasks is not None else list_tasks(suite)
+        self.env_factory = env_factory or make_env
         self.policy = make_policy()
         self.env: Any = None
         self.env_task: int | None = None
@@ -165,7 +172,7 @@ class EpisodeWorker:
 
     def run(self, task_id: int, trial: int, seed: int, max_steps: int) -> WorkerOutcome:
         """One episode, as the local runner runs it (an error is the episode's failure)."""
-        from team_vla.eval.libero_env import load_init_states, make_env
+        from team_vla.eval.libero_env import load_init_states
         from team_vla.eval.rollout import EpisodeFailed, run_episode
 
         task = self.tasks[task_id]
@@ -176,7 +183,7 @@ class EpisodeWorker:
         try:
             if self.env_task != task_id:
                 self._close_env()
-                self.env, self.env_task = make_env(task), task_id
+                self.env, self.env_task = self.env_factory(task), task_id
             result = run_episode(
                 self.env, policy, task.language, self._init_states[task_id][trial], seed=seed, max_steps=max_steps
             )
@@ -273,8 +280,12 @@ def _describe(hello: WorkerHello) -> str:
 class _Pool:
     """The actors: start, replace a dead one, check that they all evaluate the same thing."""
 
-    def __init__(self, ray: Any, suite: str, make_policy: Callable[[], Any], options: RayOptions, limit: int) -> None:
+    def __init__(
+        self, ray: Any, suite: str, make_policy: Callable[[], Any], options: RayOptions, limit: int,
+        worker_args: tuple[Any, ...] = (),
+    ) -> None:
         self.ray = ray
+        self.worker_args = worker_args  # (env_factory, tasks) for tests
         self.limit = limit  # actors started in all, replacements included
         self.started = 0
         self.suite = suite
@@ -290,7 +301,7 @@ class _Pool:
         if self.started >= self.limit:
             raise WorkerStartError(f"Ray workers keep dying ({self.started} started in all): stopping")
         self.started += 1
-        slot = _Slot(self.actor_class.remote(self.suite, self.make_policy))
+        slot = _Slot(self.actor_class.remote(self.suite, self.make_policy, *self.worker_args))
         self.slots.append(slot)
         self.hello_refs[slot.actor.hello.remote()] = slot
         return slot
@@ -347,12 +358,17 @@ def run_eval_ray(
     progress: bool = True,
     log: Callable[[str], None] | None = None,
     on_episode: Callable[[EpisodeKey, WorkerOutcome], None] | None = None,
+    env_factory: Callable[[Any], Any] | None = None,
+    tasks: Sequence[Any] | None = None,
+    max_worker_deaths: int = MAX_WORKER_DEATHS,
 ) -> Any:
     """Run the plan's unfinished episodes on Ray actors; store each as it comes back.
 
     Ray must be initialised (:func:`connect`). ``make_policy`` is a picklable callable
     that builds the policy on an actor. ``on_episode(key, outcome)`` is called after each
-    episode is stored (the outcome carries the answered action chunks). Returns the
+    episode is stored (the outcome carries the answered action chunks). ``env_factory`` and
+    ``tasks`` replace LIBERO's on the actors (tests), as in ``run_eval``; an episode whose
+    worker died ``max_worker_deaths`` times is stored as a ``WorkerDied`` failure. Returns the
     :class:`~team_vla.eval.runner.EvalOutcome`, as :func:`~team_vla.eval.runner.run_eval`.
     """
     from team_vla.eval.protocol import episode_seed
@@ -362,7 +378,11 @@ def run_eval_ray(
     say = log or (lambda msg: None)
     wanted = plan.episodes()
     n = worker_count(options, ray.cluster_resources(), len(wanted))
-    pool = _Pool(ray, plan.suite, make_policy, options, limit=4 * n + MAX_WORKER_DEATHS)
+    if max_worker_deaths < 1:
+        raise ValueError(f"max_worker_deaths must be >= 1, got {max_worker_deaths}")
+    pool = _Pool(
+        ray, plan.suite, make_policy, options, limit=4 * n + max_worker_deaths, worker_args=(env_factory, tasks)
+    )
     died = _actor_died(ray)
     deaths: collections.Counter[EpisodeKey] = collections.Counter()
     bar = None
@@ -438,7 +458,7 @@ def run_eval_ray(
                     say(f"{where} died running task {e.task_id} trial {e.trial} ({type(err).__name__}); replacing it")
                     pool.remove(slot)
                     pool.start()
-                    if deaths[e] < MAX_WORKER_DEATHS:
+                    if deaths[e] < max_worker_deaths:
                         pending.put_back(e)
                         continue
                     first_line = (str(err).strip().splitlines() or [type(err).__name__])[0]
