@@ -74,8 +74,19 @@ class WorkerStartError(RuntimeError):
     """An actor could not be started (its ``__init__`` raised, or it disagrees with the others)."""
 
 
-def import_ray() -> Any:
-    """The ``ray`` module, or :class:`RayUnavailable` saying how to install it."""
+#: set before ``import ray``: a local cluster then binds 127.0.0.1 only (Ray's own switch,
+#: the single-machine mode it uses on macOS and Windows), instead of the machine's address
+LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+def import_ray(loopback: bool = False) -> Any:
+    """The ``ray`` module, or :class:`RayUnavailable` saying how to install it.
+
+    ``loopback``: a local cluster started by this process will listen on 127.0.0.1 only
+    (takes effect when Ray is first imported; a value already in the environment is kept).
+    """
+    if loopback and "ray" not in sys.modules:
+        os.environ.setdefault(LOOPBACK_ENV, "0")
     try:
         import ray
     except ImportError as err:
@@ -525,7 +536,8 @@ def connect(ray: Any, address: str | None) -> bool:
     """Initialise Ray unless it is already; returns True if this call did (then shut it down).
 
     ``address`` None or ``"local"``: start a local cluster on this machine (no dashboard,
-    a small object store, no usage statistics sent); ``"auto"``: the cluster this
+    a small object store, no usage statistics sent; on 127.0.0.1 only when Ray was
+    imported with ``import_ray(loopback=True)``); ``"auto"``: the cluster this
     machine belongs to (``ray start``); otherwise ``HOST:PORT`` of a head node or a
     ``ray://HOST:10001`` client address.
     """
@@ -620,7 +632,7 @@ def cmd_eval_ray(args: argparse.Namespace) -> int:
     options = check_ray_args(args)
     assert options is not None
     try:
-        ray = import_ray()
+        ray = import_ray(loopback=args.ray == "local")
     except RayUnavailable as err:
         raise CliError(str(err)) from None
     make_policy = policy_factory(args, plan.suite)
