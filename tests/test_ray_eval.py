@@ -53,8 +53,19 @@ cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the fakes below t
 
 REPO = Path(__file__).resolve().parents[1]
 PLAN = EvalPlan(suite="libero_spatial", tasks=(0,), trials=2, max_steps=4)
+
+
+def _one_thread_policy() -> Any:
+    """The tiny model with TEAM on one torch thread (the reference runs on one too: another
+    thread count sums in another order, and actions then differ by ~1e-6, measured)."""
+    import torch
+
+    torch.set_num_threads(1)
+    return build_policy(suite="libero_spatial", random_model="tiny", method="team")
+
+
 #: the local run's policy, built on each actor
-MAKE_POLICY = functools.partial(build_policy, suite="libero_spatial", random_model="tiny", method="team")
+MAKE_POLICY = _one_thread_policy
 #: what identifies an episode's outcome (latency, wall time, host and pid describe the run)
 SAME = (
     "run_key", "suite", "task_id", "task_name", "instruction", "trial", "seed", "status", "success", "steps",
@@ -155,11 +166,19 @@ class RecordingPolicy:
 # ---------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict[str, Any]], list[list[np.ndarray]]]:
-    """The plan run locally, in this process: its rows and every chunk of each episode."""
+    """The plan run locally, in this process (on one torch thread, as the actors): its rows
+    and every chunk of each episode."""
+    import torch
+
     db = tmp_path_factory.mktemp("local") / "local.sqlite"
-    policy = RecordingPolicy(MAKE_POLICY())
-    with ResultStore(db) as store:
-        outcome = run_eval(PLAN, policy, store, version=team_vla.__version__, progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        policy = RecordingPolicy(MAKE_POLICY())
+        with ResultStore(db) as store:
+            outcome = run_eval(PLAN, policy, store, version=team_vla.__version__, progress=False)
+    finally:
+        torch.set_num_threads(threads)
     assert outcome.ran == 2 and len(policy.episodes) == 2
     return _rows(db), policy.episodes
 
