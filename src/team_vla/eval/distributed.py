@@ -468,9 +468,11 @@ def run_eval_ray(
                     where = _describe(slot.hello) if slot.hello else "a worker"
                     say(f"{where} died running task {e.task_id} trial {e.trial} ({type(err).__name__}); replacing it")
                     pool.remove(slot)
-                    pool.start()
                     if deaths[e] < max_worker_deaths:
                         pending.put_back(e)
+                    if len(pending):
+                        pool.start()  # a replacement, on whatever node Ray finds room
+                    if deaths[e] < max_worker_deaths:
                         continue
                     first_line = (str(err).strip().splitlines() or [type(err).__name__])[0]
                     outcome = WorkerOutcome(
