@@ -27,6 +27,7 @@ from typing import Any
 
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # before `import ray`: 127.0.0.1 only
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")  # others' jobs share this machine's memory
 
 import team_vla  # noqa: E402
 from team_vla.bench.timing import environment, write_json  # noqa: E402

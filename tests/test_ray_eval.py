@@ -24,6 +24,9 @@ from typing import Any, Callable, Iterator
 
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # before `import ray`: a loopback-only cluster
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+# Ray's memory monitor kills workers when the whole machine is at 95 % memory, which other
+# people's jobs on a shared machine can cause: the tests count deaths exactly, so it is off
+os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -91,6 +91,17 @@ def test_pending_episodes_keep_an_actor_on_the_task_whose_env_it_holds() -> None
     assert pending.take(None) == EpisodeKey(2, 1) and pending.take(None) is None and len(pending) == 0
 
 
+def test_a_worker_lost_to_memory_or_its_node_counts_as_a_death_not_an_episode_error() -> None:
+    import ray
+
+    from team_vla.eval.distributed import actor_died_errors
+
+    died = actor_died_errors(ray)
+    for name in ("ActorDiedError", "ActorUnavailableError", "WorkerCrashedError", "OutOfMemoryError", "NodeDiedError"):
+        assert issubclass(getattr(ray.exceptions, name), died), name
+    assert not issubclass(ray.exceptions.RayTaskError, died)  # an error raised by our own code is not a death
+
+
 # ---------------------------------------------------------------------- stores
 def _store(path: Path, episodes: dict[tuple[int, int], bool | None], run: RunSpec = RUN) -> Path:
     """A results file with ``(task, trial) -> success`` finished (None: left 'started')."""

@@ -13,7 +13,7 @@ the task whose env it holds.
 Faults:
 
 * an actor that dies mid-episode (killed, out of memory, its node lost: ``RayActorError``,
-  ``WorkerCrashedError``) is replaced by a new actor and its episode is sent again (its
+  ``WorkerCrashedError``, ``OutOfMemoryError``, ``NodeDiedError``) is replaced by a new actor and its episode is sent again (its
   ``attempts`` goes up); an episode that took its worker down
   :data:`MAX_WORKER_DEATHS` times is stored as a failure with a ``WorkerDied`` error;
 * an episode that raises inside the actor is a failure stored with its error, as locally;
@@ -355,8 +355,19 @@ class _Pool:
             self.remove(slot)
 
 
-def _actor_died(ray: Any) -> tuple[type[BaseException], ...]:
-    return (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError)
+#: Ray's errors for "the process (or its node) running the task is gone", not the episode's doing
+_DEATHS = (
+    "RayActorError",  # ActorDiedError, ActorUnavailableError
+    "WorkerCrashedError",
+    "OutOfMemoryError",  # Ray's memory monitor killed the worker (the node ran low on memory)
+    "NodeDiedError",
+    "LocalRayletDiedError",
+)
+
+
+def actor_died_errors(ray: Any) -> tuple[type[BaseException], ...]:
+    """The exceptions after which an episode is sent to another actor (those this Ray has)."""
+    return tuple(getattr(ray.exceptions, name) for name in _DEATHS if hasattr(ray.exceptions, name))
 
 
 def run_eval_ray(
@@ -394,7 +405,7 @@ def run_eval_ray(
     pool = _Pool(
         ray, plan.suite, make_policy, options, limit=4 * n + max_worker_deaths, worker_args=(env_factory, tasks)
     )
-    died = _actor_died(ray)
+    died = actor_died_errors(ray)
     deaths: collections.Counter[EpisodeKey] = collections.Counter()
     bar = None
     try:
