@@ -108,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
                     elif rows != reference:
                         raise RuntimeError(f"{name} stored other outcomes than the first run: {rows} vs {reference}")
                     samples[name].append(wall)
-                    print(f"round {r + 1} {name:>6}: {wall:7.1f} s  {60 * episodes / wall:6.2f} episodes/min", flush=True)
+                    rate = 60 * episodes / wall
+                    print(f"round {r + 1} {name:>6}: {wall:7.1f} s  {rate:6.2f} episodes/min", flush=True)
     finally:
         ray.shutdown()
 

@@ -13,9 +13,9 @@ the task whose env it holds.
 Faults:
 
 * an actor that dies mid-episode (killed, out of memory, its node lost: ``RayActorError``,
-  ``WorkerCrashedError``, ``OutOfMemoryError``, ``NodeDiedError``) is replaced by a new actor and its episode is sent again (its
-  ``attempts`` goes up); an episode that took its worker down
-  :data:`MAX_WORKER_DEATHS` times is stored as a failure with a ``WorkerDied`` error;
+  ``WorkerCrashedError``, ``OutOfMemoryError``, ``NodeDiedError``) is replaced by a new
+  actor and its episode is sent again (its ``attempts`` goes up); an episode that took
+  its worker down :data:`MAX_WORKER_DEATHS` times is stored as a failure (``WorkerDied``);
 * an episode that raises inside the actor is a failure stored with its error, as locally;
 * an :class:`~team_vla.eval.rollout.AbortRun` in an actor (the policy server is gone) and
   Ctrl-C / SIGTERM stop the run; the episodes in flight stay ``started`` and are rerun
@@ -494,7 +494,9 @@ def run_eval_ray(
                     raise EpisodeAborted(outcome.aborted)
                 assert outcome.result is not None
                 result = outcome.result
-                error = None if outcome.error_type is None else WorkerError(outcome.error_type, outcome.error_message or "")
+                error = None
+                if outcome.error_type is not None:
+                    error = WorkerError(outcome.error_type, outcome.error_message or "")
                 if error is not None:
                     errors += 1
                     say(f"episode task {e.task_id} trial {e.trial} failed with {outcome.error_type}: {error}")
@@ -536,7 +538,8 @@ def _handle_hello(
     except died as err:
         if getattr(err, "actor_init_failed", False):  # its __init__ raised: the same on every actor
             cause = str(err).strip().splitlines()
-            raise WorkerStartError(f"a Ray worker could not start: {cause[-1] if cause else type(err).__name__}") from err
+            last = cause[-1] if cause else type(err).__name__
+            raise WorkerStartError(f"a Ray worker could not start: {last}") from err
         say(f"a Ray worker died while starting ({type(err).__name__}); starting another")
         pool.remove(slot)
         pool.start()

@@ -111,7 +111,8 @@ def summarize(store: ResultStore | MergedResults) -> dict[str, Any]:
                 "tasks": task_entries,
             }
         )
-    return {"database": str(store.path), "databases": [str(p) for p in getattr(store, "paths", [store.path])], "runs": out}
+    paths = getattr(store, "paths", [store.path])  # several when merged
+    return {"database": str(store.path), "databases": [str(p) for p in paths], "runs": out}
 
 
 def _agg_dict(agg: Aggregate) -> dict[str, Any]:
