@@ -348,18 +348,23 @@ class FakeEnv:
 
 class ScriptedPolicy:
     """At the listed trials: SIGKILLs its own process, raises, or (while the flag file
-    exists) fails as an unreachable policy server does."""
+    exists) fails as an unreachable policy server does; every query waits while ``hold`` exists."""
 
     info = PolicyInfo("fake:model", "none", None, {}, "cpu", "float32")
 
-    def __init__(self, kill: frozenset[int], raise_: frozenset[int], abort: frozenset[int], flag: str) -> None:
-        self.kill, self.raise_, self.abort, self.flag = kill, raise_, abort, flag
+    def __init__(
+        self, kill: frozenset[int], raise_: frozenset[int], abort: frozenset[int], flag: str, hold: str | None = None
+    ) -> None:
+        self.kill, self.raise_, self.abort, self.flag, self.hold = kill, raise_, abort, flag, hold
 
     def reset(self) -> None:
         pass
 
     def query(self, inputs: Any, instruction: str) -> QueryResult:
         trial = int(inputs.proprio[0])
+        end = time.monotonic() + 60
+        while self.hold is not None and os.path.exists(self.hold) and time.monotonic() < end:
+            time.sleep(0.05)  # an episode in progress, until the test lets it go
         if trial in self.kill:
             os.kill(os.getpid(), signal.SIGKILL)
         if trial in self.raise_:
@@ -412,3 +417,37 @@ def test_episode_errors_in_actors_are_stored_failures_and_an_abort_stops_the_run
     outcome = run()
     assert (outcome.total, outcome.skipped, outcome.ran, outcome.successes) == (4, 3, 1, 2)
     assert _status(db)[3] == (3, "finished", 2) and _rows(db)[3]["success"] == 1
+
+
+def test_ctrl_c_on_the_driver_leaves_the_episode_in_flight_to_be_rerun(
+    cluster: str, tmp_path: Path, fake_task: TaskInfo
+) -> None:
+    from team_vla.eval.interrupts import deferred_interrupts
+
+    db, hold = tmp_path / "r.sqlite", tmp_path / "hold"
+    hold.touch()
+    policy = functools.partial(ScriptedPolicy, frozenset(), frozenset(), frozenset(), str(tmp_path / "no"), str(hold))
+    plan = EvalPlan(suite="libero_spatial", tasks=(0,), trials=1)
+
+    def run() -> Any:
+        with ResultStore(db) as store, deferred_interrupts():  # as `team-vla eval --ray` runs it
+            return run_eval_ray(plan, policy, store, version=team_vla.__version__, options=RayOptions(workers=1),
+                                progress=False, env_factory=FakeEnv, tasks=[fake_task])
+
+    def ctrl_c_once_the_episode_runs() -> None:
+        end = time.monotonic() + 120
+        while _status(db) != [(0, "started", 1)] and time.monotonic() < end:
+            time.sleep(0.1)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=ctrl_c_once_the_episode_runs, daemon=True).start()
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    assert _status(db) == [(0, "started", 1)]
+    actor = _rows(db)[0]["pid"]
+    assert not _gone({actor}, timeout=30), "the interrupted driver left its actor running"
+    hold.unlink()
+    outcome = run()  # the same command again
+    assert (outcome.ran, outcome.successes) == (1, 1) and _status(db) == [(0, "finished", 2)]
+    assert time.monotonic() - t0 < 120
