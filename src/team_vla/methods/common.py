@@ -3,6 +3,8 @@ top-k with a stable tie-break, and keeping a chosen visual subset (roles from th
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
 from torch import Tensor
 
@@ -25,6 +27,17 @@ def reads_instruction_only(query: str) -> bool:
     must then know them (an ``instruction_mask``, or the official prompt's ids)."""
     roles = QUERY_ROLES[query]
     return Role.INSTRUCTION in roles and Role.TEMPLATE not in roles
+
+
+def check_cut_layers(field: str, value: int | Sequence[int], num_layers: int) -> None:
+    """A cut after layer ``l`` needs a layer after it: ``value`` (one layer or several) in
+    [0, num_layers - 2], else a ValueError naming ``field``."""
+    layers = [value] if isinstance(value, int) else list(value)
+    if any(layer > num_layers - 2 for layer in layers):
+        raise ValueError(
+            f"{field} must be in [0, {num_layers - 2}] for a backbone of {num_layers} layers "
+            f"(the cut needs a layer after it), got {value if isinstance(value, int) else layers}"
+        )
 
 
 def visual_slots(layout: TokenLayout) -> tuple[Tensor, Tensor]:

@@ -33,7 +33,7 @@ from torch import Tensor
 from team_vla.compress.api import register_method
 from team_vla.compress.base import Compressor, SequenceState, Timer
 from team_vla.compress.layout import Role, gather_tokens
-from team_vla.methods.common import QUERY_ROLES, reads_instruction_only, keep_visual, query_attention, rank_desc, visual_slots
+from team_vla.methods.common import QUERY_ROLES, check_cut_layers, reads_instruction_only, keep_visual, query_attention, rank_desc, visual_slots
 from team_vla.methods.options import (
     MethodOptions,
     check_choice,
@@ -169,11 +169,7 @@ class EfficientVLACompressor(Compressor):
         return reads_instruction_only(self.options.query)
 
     def check_model(self, num_layers: int) -> None:
-        if not self.options.score_layer <= num_layers - 2:
-            raise ValueError(
-                f"score_layer must be in [0, {num_layers - 2}] for a backbone of {num_layers} layers, "
-                f"got {self.options.score_layer}"
-            )
+        check_cut_layers("score_layer", self.options.score_layer, num_layers)
         bad = [s for s in self.options.skip_layers if s >= num_layers]
         if bad:
             raise ValueError(f"skip_layers must be in [0, {num_layers - 1}], got {list(self.options.skip_layers)}")

@@ -24,7 +24,7 @@ from torch import Tensor
 from team_vla.compress.api import register_method
 from team_vla.compress.base import Compressor, SequenceState, Timer
 from team_vla.compress.layout import Role
-from team_vla.methods.common import QUERY_ROLES, reads_instruction_only, keep_visual, per_view_top_k, query_attention, top_k_mask, visual_slots
+from team_vla.methods.common import QUERY_ROLES, check_cut_layers, reads_instruction_only, keep_visual, per_view_top_k, query_attention, top_k_mask, visual_slots
 from team_vla.methods.options import MethodOptions, check_bool, check_choice, check_int, fit_layer
 
 Query = Literal["prefill", "last", "prompt", "instruction", "action"]
@@ -75,11 +75,7 @@ class FastVCompressor(Compressor):
         return reads_instruction_only(self.options.query)
 
     def check_model(self, num_layers: int) -> None:
-        if not self.options.score_layer <= num_layers - 2:
-            raise ValueError(
-                f"score_layer must be in [0, {num_layers - 2}] for a backbone of {num_layers} layers "
-                f"(the cut needs a layer after it), got {self.options.score_layer}"
-            )
+        check_cut_layers("score_layer", self.options.score_layer, num_layers)
 
     def budget(self, visual: int) -> int:
         keep = self.options.keep

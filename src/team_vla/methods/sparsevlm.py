@@ -36,7 +36,7 @@ from torch import Tensor
 from team_vla.compress.api import register_method
 from team_vla.compress.base import Compressor, SequenceState, Timer
 from team_vla.compress.layout import Role, TokenLayout, gather_tokens, pack_positions
-from team_vla.methods.common import QUERY_ROLES, reads_instruction_only, rank_desc, top_k_mask, visual_slots
+from team_vla.methods.common import QUERY_ROLES, check_cut_layers, reads_instruction_only, rank_desc, top_k_mask, visual_slots
 from team_vla.methods.options import (
     MethodOptions,
     check_bool,
@@ -188,12 +188,7 @@ class SparseVLMCompressor(Compressor):
         return reads_instruction_only(self.options.rater_tokens)
 
     def check_model(self, num_layers: int) -> None:
-        bad = [layer for layer in self.options.layers if layer > num_layers - 2]
-        if bad:
-            raise ValueError(
-                f"layers must be in [0, {num_layers - 2}] for a backbone of {num_layers} layers "
-                f"(each cut needs a layer after it), got {list(self.options.layers)}"
-            )
+        check_cut_layers("layers", self.options.layers, num_layers)
 
     def begin(self, state: SequenceState) -> None:
         super().begin(state)

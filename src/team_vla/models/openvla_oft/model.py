@@ -23,6 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
+from team_vla.compress.host import CompressorHost
 from team_vla.compress.layout import TokenLayout
 from team_vla.models.openvla_oft import checkpoint as ckpt
 from team_vla.models.openvla_oft.backbone import LlamaBackbone
@@ -69,7 +70,7 @@ class LanguageModel(nn.Module):
         self.model = LlamaBackbone(config.text)
 
 
-class OpenVLAOFT(nn.Module):
+class OpenVLAOFT(CompressorHost, nn.Module):
     """The clean-room OpenVLA-OFT policy."""
 
     def __init__(self, config: OFTConfig) -> None:
@@ -90,17 +91,6 @@ class OpenVLAOFT(nn.Module):
         self._processor_error: str | None = "no processor attached"
 
     # ------------------------------------------------------------------ properties
-    @property
-    def compressor(self) -> Compressor:
-        return self._compressor
-
-    @compressor.setter
-    def compressor(self, value: Compressor) -> None:
-        if not isinstance(value, Compressor):
-            raise ValueError(f"compressor must be a team_vla Compressor, got {type(value).__name__}")
-        value.check_model(self.num_backbone_layers)
-        self._compressor = value
-
     @property
     def processor(self) -> Any:
         if self._processor is None:
@@ -123,10 +113,6 @@ class OpenVLAOFT(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.language_model.model.embed_tokens.weight.device
-
-    def reset(self) -> None:
-        """Episode boundary: forget per-episode compressor state (frames, caches of temporal methods)."""
-        self._compressor.reset()
 
     # ------------------------------------------------------------------ construction
     @classmethod

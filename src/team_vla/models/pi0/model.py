@@ -33,6 +33,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
+from team_vla.compress.host import CompressorHost
 from team_vla.compress.layout import Role, TokenLayout
 from team_vla.config import TeamConfig
 from team_vla.models.pi0.config import Pi0Config
@@ -118,7 +119,7 @@ class PrefixCache:
     hidden: Tensor | None  # final-norm prefix hidden states (only with need_hidden)
 
 
-class Pi0(nn.Module):
+class Pi0(CompressorHost, nn.Module):
     """The clean-room pi0 / pi0.5 policy."""
 
     def __init__(self, config: Pi0Config) -> None:
@@ -169,17 +170,6 @@ class Pi0(nn.Module):
         return self.paligemma_with_expert.gemma_expert.model
 
     @property
-    def compressor(self) -> Compressor:
-        return self._compressor
-
-    @compressor.setter
-    def compressor(self, value: Compressor) -> None:
-        if not isinstance(value, Compressor):
-            raise ValueError(f"compressor must be a team_vla Compressor, got {type(value).__name__}")
-        value.check_model(self.num_backbone_layers)
-        self._compressor = value
-
-    @property
     def num_backbone_layers(self) -> int:
         """Prefix layers (what ``Compressor.check_model`` and ``team_vla.compress`` check)."""
         return self.config.vlm.depth
@@ -191,10 +181,6 @@ class Pi0(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.prefix_lm.embed_tokens.weight.device
-
-    def reset(self) -> None:
-        """Episode boundary: forget per-episode compressor state."""
-        self._compressor.reset()
 
     def team_preset(self, name: str, **overrides: Any) -> TeamConfig:
         """TEAM's LIBERO preset ``name`` for this model: the merge at the middle prefix layer."""
