@@ -1,0 +1,37 @@
+"""What a model needs to carry a compressor: one checked attachment point and an episode reset.
+
+Both model families mix this in, so attaching a method (``team_vla.compress``) checks it
+against the model's depth the same way everywhere, and ``model.reset()`` (called by the
+rollout at every episode start) clears per-episode compressor state (the frames and caches
+of the temporal methods) the same way everywhere.
+"""
+
+from __future__ import annotations
+
+from team_vla.compress.base import Compressor
+
+
+class CompressorHost:
+    """Mixin for a model whose backbone loop calls ``self.compressor``'s hooks.
+
+    The model sets ``self._compressor = Compressor()`` (no compression) in its constructor
+    and defines ``num_backbone_layers``: the layers a method's layer options refer to.
+    """
+
+    _compressor: Compressor
+    num_backbone_layers: int  # a property of each model
+
+    @property
+    def compressor(self) -> Compressor:
+        return self._compressor
+
+    @compressor.setter
+    def compressor(self, value: Compressor) -> None:
+        if not isinstance(value, Compressor):
+            raise ValueError(f"compressor must be a team_vla Compressor, got {type(value).__name__}")
+        value.check_model(self.num_backbone_layers)
+        self._compressor = value
+
+    def reset(self) -> None:
+        """Episode boundary: forget per-episode compressor state (frames, caches of temporal methods)."""
+        self._compressor.reset()
