@@ -10,7 +10,6 @@ import dataclasses
 import json
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import time
@@ -26,6 +25,7 @@ from team_vla.eval import protocol as P
 from team_vla.eval.libero_env import close_env, list_tasks, load_init_states, make_env
 from team_vla.eval.policy import QueryResult, fit_to_depth
 from team_vla.eval.rollout import run_episode
+from store_rows import episode_rows
 
 pytestmark = pytest.mark.libero
 
@@ -119,19 +119,6 @@ def _env() -> dict[str, str]:
     return {k: v for k, v in os.environ.items() if k != "TEAM_VLA_DEBUG"}
 
 
-def _rows(db: Path) -> list[dict[str, Any]]:
-    if not db.exists():
-        return []
-    conn = sqlite3.connect(str(db), timeout=30)
-    conn.row_factory = sqlite3.Row
-    try:
-        return [dict(r) for r in conn.execute("SELECT * FROM episodes ORDER BY task_id, trial")]
-    except sqlite3.OperationalError:
-        return []  # the tables are not created yet
-    finally:
-        conn.close()
-
-
 def test_cli_runs_a_real_episode_with_team_and_stores_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     db, videos = tmp_path / "results.sqlite", tmp_path / "videos"
     proc = subprocess.run(
@@ -143,7 +130,7 @@ def test_cli_runs_a_real_episode_with_team_and_stores_it(tmp_path: Path, capsys:
     assert "libero_spatial: 0/1 successful" in proc.stdout
     assert "success 0/1" in proc.stderr  # the progress bar's running success rate
 
-    (row,) = _rows(db)
+    (row,) = episode_rows(db)
     task = list_tasks("libero_spatial")[0]
     assert row["status"] == "finished" and row["attempts"] == 1
     assert (row["suite"], row["task_id"], row["task_name"], row["trial"]) == ("libero_spatial", 0, task.name, 0)
@@ -220,7 +207,7 @@ def test_killed_eval_resumes_without_losing_or_repeating_episodes(tmp_path: Path
         return p
 
     def status() -> list[tuple[int, str, int]]:
-        return [(r["trial"], r["status"], r["attempts"]) for r in _rows(db)]
+        return [(r["trial"], r["status"], r["attempts"]) for r in episode_rows(db)]
 
     # 1) Ctrl-C (SIGINT) while trial 1 runs: trial 0 is stored, trial 1 is left 'started'
     proc = start()
@@ -230,7 +217,7 @@ def test_killed_eval_resumes_without_losing_or_repeating_episodes(tmp_path: Path
     assert proc.returncode == 130, err[-2000:]
     assert "interrupted" in err and "Traceback" not in err
     assert status() == [(0, "finished", 1), (1, "started", 1)]
-    first_row = _rows(db)[0]
+    first_row = episode_rows(db)[0]
 
     # 2) SIGKILL in the middle of the rerun of trial 1: nothing can be cleaned up
     proc = start()
@@ -246,7 +233,7 @@ def test_killed_eval_resumes_without_losing_or_repeating_episodes(tmp_path: Path
     out, err = proc.communicate(timeout=400)
     assert proc.returncode == 0, err[-3000:]
     assert "ran 1, 1 already done" in out
-    rows = _rows(db)
+    rows = episode_rows(db)
     assert [(r["trial"], r["status"], r["attempts"]) for r in rows] == [(0, "finished", 1), (1, "finished", 3)]
     assert rows[0] == first_row  # the finished episode was not touched by the reruns
     assert len({r["run_key"] for r in rows}) == 1

@@ -14,7 +14,6 @@ import functools
 import logging
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import threading
@@ -50,6 +49,7 @@ from team_vla.eval.runner import EvalPlan, run_eval  # noqa: E402
 from team_vla.eval.store import EpisodeKey, ResultStore  # noqa: E402
 from team_vla.serve.client import ServerUnavailable  # noqa: E402
 from team_vla.serve.process import ServerProcess  # noqa: E402
+from store_rows import episode_rows  # noqa: E402
 
 pytestmark = pytest.mark.libero
 cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the fakes below travel to the actors by value
@@ -78,21 +78,8 @@ SAME = (
 
 
 # ---------------------------------------------------------------------- helpers
-def _rows(db: Path) -> list[dict[str, Any]]:
-    if not db.exists():
-        return []
-    conn = sqlite3.connect(str(db), timeout=30)
-    conn.row_factory = sqlite3.Row
-    try:
-        return [dict(r) for r in conn.execute("SELECT * FROM episodes ORDER BY task_id, trial")]
-    except sqlite3.OperationalError:
-        return []  # the tables are not created yet
-    finally:
-        conn.close()
-
-
 def _status(db: Path) -> list[tuple[int, str, int]]:
-    return [(r["trial"], r["status"], r["attempts"]) for r in _rows(db)]
+    return [(r["trial"], r["status"], r["attempts"]) for r in episode_rows(db)]
 
 
 def _alive(pid: int) -> bool:
@@ -183,7 +170,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[dict[str, 
     finally:
         torch.set_num_threads(threads)
     assert outcome.ran == 2 and len(policy.episodes) == 2
-    return _rows(db), policy.episodes
+    return episode_rows(db), policy.episodes
 
 
 @pytest.fixture(scope="module")
@@ -220,10 +207,10 @@ def test_ray_run_equals_a_local_run_and_a_killed_worker_loses_nothing(
     def kill_the_worker_of_trial_1() -> None:
         """SIGKILL the actor running trial 1, 3 s into its episode (env creation / reset)."""
         while not done.is_set():
-            row = next((r for r in _rows(db) if r["trial"] == 1), None)
+            row = next((r for r in episode_rows(db) if r["trial"] == 1), None)
             if row is not None and row["status"] == "started":
                 time.sleep(3.0)
-                row = next(r for r in _rows(db) if r["trial"] == 1)
+                row = next(r for r in episode_rows(db) if r["trial"] == 1)
                 killed["row"] = row
                 if row["status"] == "started" and row["attempts"] == 1:
                     os.kill(row["pid"], signal.SIGKILL)
@@ -250,7 +237,7 @@ def test_ray_run_equals_a_local_run_and_a_killed_worker_loses_nothing(
 
     # every episode exactly once: trial 1 was rerun by another worker, nothing counted twice
     assert (outcome.total, outcome.ran, outcome.skipped, outcome.errors) == (2, 2, 0, 0)
-    rows = _rows(db)
+    rows = episode_rows(db)
     assert [(r["trial"], r["status"], r["attempts"]) for r in rows] == [(0, "finished", 1), (1, "finished", 2)]
     assert rows[1]["pid"] != killed["pid"]
     assert set(outcomes) == {EpisodeKey(0, 0), EpisodeKey(0, 1)}
@@ -289,7 +276,7 @@ def test_a_killed_driver_resumes_with_workers_querying_a_served_model(
         driver.communicate(timeout=60)
         assert driver.returncode == -signal.SIGKILL
         assert _status(db) == [(0, "finished", 1), (1, "started", 1)]
-        orphan = _rows(db)[1]["pid"]  # the dead driver's actor: Ray ends it with its owner
+        orphan = episode_rows(db)[1]["pid"]  # the dead driver's actor: Ray ends it with its owner
         assert not _gone({orphan}, timeout=60), "the killed driver's actor is still running"
 
         # the same command again: trial 0 is kept, trial 1 is rerun, the run completes
@@ -302,7 +289,7 @@ def test_a_killed_driver_resumes_with_workers_querying_a_served_model(
             driver.kill()
             driver.communicate(timeout=30)
         assert server.terminate() == 0
-    rows = _rows(db)
+    rows = episode_rows(db)
     assert [(r["trial"], r["status"], r["attempts"]) for r in rows] == [(0, "finished", 1), (1, "finished", 2)]
     # served through Ray workers = local: same run key, seeds, outcomes and kept tokens
     assert [{k: r[k] for k in SAME} for r in rows] == [{k: r[k] for k in SAME} for r in ref_rows]
@@ -403,7 +390,7 @@ def test_episode_errors_in_actors_are_stored_failures_and_an_abort_stops_the_run
         run()
     assert isinstance(raised.value, AbortRun)
     assert _status(db) == [(0, "finished", 1), (1, "finished", 1), (2, "finished", 1), (3, "started", 1)]
-    rows = _rows(db)
+    rows = episode_rows(db)
     assert (rows[0]["success"], rows[0]["error_type"]) == (0, "WorkerDied")
     assert "its Ray worker died 1 times (ActorDiedError" in rows[0]["error_message"]
     assert sum("died running task 0 trial 0" in m for m in logs) == 1
@@ -416,7 +403,7 @@ def test_episode_errors_in_actors_are_stored_failures_and_an_abort_stops_the_run
     flag.unlink()  # the server is back: the same run resumes and finishes that episode only
     outcome = run()
     assert (outcome.total, outcome.skipped, outcome.ran, outcome.successes) == (4, 3, 1, 2)
-    assert _status(db)[3] == (3, "finished", 2) and _rows(db)[3]["success"] == 1
+    assert _status(db)[3] == (3, "finished", 2) and episode_rows(db)[3]["success"] == 1
 
 
 def test_ctrl_c_on_the_driver_leaves_the_episode_in_flight_to_be_rerun(
@@ -445,7 +432,7 @@ def test_ctrl_c_on_the_driver_leaves_the_episode_in_flight_to_be_rerun(
     with pytest.raises(KeyboardInterrupt):
         run()
     assert _status(db) == [(0, "started", 1)]
-    actor = _rows(db)[0]["pid"]
+    actor = episode_rows(db)[0]["pid"]
     assert not _gone({actor}, timeout=30), "the interrupted driver left its actor running"
     hold.unlink()
     outcome = run()  # the same command again

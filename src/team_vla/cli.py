@@ -354,15 +354,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
             )
     finally:
         store.close()
+    print(eval_summary(plan.suite, outcome, args.db))
+    return 0
+
+
+def eval_summary(suite: str, outcome: Any, db: Any) -> str:
+    """The line ``team-vla eval`` ends with, local or on Ray: successes, what ran, where it is stored."""
     rate = 100 * outcome.successes / outcome.total if outcome.total else 0.0
-    print(
-        f"{plan.suite}: {outcome.successes}/{outcome.total} successful ({rate:.1f}%); ran {outcome.ran}, "
+    return (
+        f"{suite}: {outcome.successes}/{outcome.total} successful ({rate:.1f}%); ran {outcome.ran}, "
         f"{outcome.skipped} already done"
         + (f", {outcome.errors} raised (stored as failures with their errors)" if outcome.errors else "")
-        + f"; run {outcome.run_key} in {args.db} "
-        f"(see: {PROG} report --db {args.db})"
+        + f"; run {outcome.run_key} in {db} (see: {PROG} report --db {db})"
     )
-    return 0
 
 
 # ---------------------------------------------------------------------- report

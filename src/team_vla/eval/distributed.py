@@ -640,7 +640,7 @@ def policy_factory(args: argparse.Namespace, suite: str) -> Callable[[], Any]:
 def cmd_eval_ray(args: argparse.Namespace) -> int:
     """``team-vla eval ... --ray``: validate, connect, run, print the same summary line."""
     import team_vla
-    from team_vla.cli import PROG, CliError, validate_eval_args
+    from team_vla.cli import CliError, eval_summary, validate_eval_args
     from team_vla.eval.interrupts import deferred_interrupts
     from team_vla.eval.store import ResultStore
 
@@ -668,11 +668,5 @@ def cmd_eval_ray(args: argparse.Namespace) -> int:
                 ray.shutdown()
     finally:
         store.close()
-    rate = 100 * outcome.successes / outcome.total if outcome.total else 0.0
-    print(
-        f"{plan.suite}: {outcome.successes}/{outcome.total} successful ({rate:.1f}%); ran {outcome.ran}, "
-        f"{outcome.skipped} already done"
-        + (f", {outcome.errors} raised (stored as failures with their errors)" if outcome.errors else "")
-        + f"; run {outcome.run_key} in {args.db} (see: {PROG} report --db {args.db})"
-    )
+    print(eval_summary(plan.suite, outcome, args.db))
     return 0
