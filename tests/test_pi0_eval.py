@@ -15,7 +15,8 @@ import pytest
 from team_vla.eval import protocol as P
 from team_vla.eval.pi0_policy import REPLAN_STEPS, Pi0Policy, build_pi0_policy, pi0_action_transform
 
-from test_eval_libero_run import _cli, _env, _rows
+from store_rows import episode_rows
+from test_eval_libero_run import _cli, _env
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -95,7 +96,7 @@ def test_cli_runs_a_real_pi0_episode_with_team(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "libero_spatial: 0/1 successful" in proc.stdout
-    (row,) = _rows(db)
+    (row,) = episode_rows(db)
     assert row["status"] == "finished" and row["steps"] == 10 and row["max_steps"] == 10
     assert row["num_queries"] == 2  # 10 steps, 5 actions per query
     assert 0 < row["kept_stage1_mean"] < 512 and row["kept_stage2_mean"] == 50  # libero_spatial: M = 50
