@@ -166,9 +166,10 @@ def test_every_registered_method_runs_on_pi0(tiny: Pi0) -> None:
         else:
             spec = options()
             spec = spec.fit_to_depth(tiny.num_backbone_layers) if hasattr(spec, "fit_to_depth") else spec
-        if name in FRAME_METHODS:  # they compare the frames of consecutive queries: refused on pi0, clearly
-            with compressed(tiny, spec), pytest.raises(ValueError, match="frames of consecutive queries.*pi0 does not"):
-                tiny.sample_actions(**x)
+        if name in FRAME_METHODS:  # they compare the frames of consecutive queries: refused on pi0 when attached
+            with pytest.raises(ValueError, match="frames of consecutive queries.*pi0 does not"):
+                with compressed(tiny, spec):
+                    pass
             continue
         with compressed(tiny, spec):
             out = tiny.sample_actions(**x)

@@ -214,6 +214,31 @@ def test_rowwise_gives_each_episode_of_a_batch_its_own_cache(model) -> None:
         assert max(r[b] for r in reused_batch) > 0
 
 
+class FrameProbe(Compressor):
+    """The plain model, recording the frames the forward handed it."""
+
+    def __init__(self, needs_frames: bool) -> None:
+        super().__init__()
+        self.needs_frames = needs_frames
+        self.seen: object = "not called"
+
+    def before_backbone(self, state: SequenceState) -> SequenceState:
+        self.seen = state.extras.get("frames")
+        return state
+
+
+def test_frames_are_recovered_only_for_a_method_that_reads_them(model) -> None:
+    x = inputs(model)
+    quiet, reader = FrameProbe(False), FrameProbe(True)
+    for probe in (quiet, reader):
+        model.compressor = probe
+        model.forward_tokens(**x)
+    assert quiet.seen is None
+    assert isinstance(reader.seen, torch.Tensor) and reader.seen.shape[:2] == (1, model.config.num_images)
+    assert float(reader.seen.min()) >= 0.0 and float(reader.seen.max()) <= 255.0
+    assert RowwiseCompressor([FrameProbe(False), VLACacheCompressor(OPTIONS)]).needs_frames
+
+
 def test_the_shipped_alias_compares_the_frame_with_itself(model) -> None:
     a, b = inputs(model, frame_seed=0), inputs(model, frame_seed=1)
     team_vla.compress(model, OPTIONS.replace(compare_to="current"))

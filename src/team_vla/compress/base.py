@@ -163,6 +163,10 @@ class Compressor:
     #: path) and the probabilities are computed beside it (one extra QK^T + softmax); False:
     #: the output is ``probs @ V`` from the explicit softmax (the FastV-style eager path)
     probs_beside_sdpa: bool = False
+    #: True if the method reads the 0-255 camera frames of the forward (``extras["frames"]``):
+    #: the model recovers them from its pixel values only then, and a model that cannot
+    #: (``CompressorHost.passes_frames`` False) refuses the method when it is attached
+    needs_frames: bool = False
 
     def __init__(self) -> None:
         self.stats = CompressionStats()

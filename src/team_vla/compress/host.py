@@ -20,6 +20,8 @@ class CompressorHost:
 
     _compressor: Compressor
     num_backbone_layers: int  # a property of each model
+    #: True if the forward can hand a method its 0-255 camera frames (``extras["frames"]``)
+    passes_frames: bool = False
 
     @property
     def compressor(self) -> Compressor:
@@ -30,6 +32,11 @@ class CompressorHost:
         if not isinstance(value, Compressor):
             raise ValueError(f"compressor must be a team_vla Compressor, got {type(value).__name__}")
         value.check_model(self.num_backbone_layers)
+        if value.needs_frames and not self.passes_frames:
+            raise ValueError(
+                f"method {value.name!r} compares the frames of consecutive queries, but {type(self).__name__} "
+                "does not pass its camera frames to a compressor (OpenVLA-OFT does; pi0 does not)"
+            )
         self._compressor = value
 
     def reset(self) -> None:

@@ -95,6 +95,10 @@ class KeptSetRecorder(Compressor):
     def needs_instruction_roles(self) -> bool:  # type: ignore[override]
         return self.inner.needs_instruction_roles
 
+    @property
+    def needs_frames(self) -> bool:  # type: ignore[override]
+        return self.inner.needs_frames
+
     def check_model(self, num_layers: int) -> None:
         self.inner.check_model(num_layers)
 

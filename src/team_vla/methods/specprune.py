@@ -214,6 +214,7 @@ def dynamic_keep(scores: Tensor, visual: Tensor, ratio: float, floor: int) -> tu
 class SpecPruneCompressor(Compressor):
     name = "specprune"
     probs_beside_sdpa = True
+    needs_frames = True  # compares this query's frames with the previous one's
 
     def __init__(self, options: SpecPruneOptions) -> None:
         super().__init__()

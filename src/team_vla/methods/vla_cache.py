@@ -158,6 +158,7 @@ def reusable_positions(static: Tensor, relevant: Tensor, positions: Tensor) -> T
 class VLACacheCompressor(Compressor):
     name = "vla_cache"
     probs_beside_sdpa = True
+    needs_frames = True  # compares this query's frames with the previous one's
 
     def __init__(self, options: VLACacheOptions) -> None:
         super().__init__()

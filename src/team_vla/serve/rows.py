@@ -88,6 +88,7 @@ class RowwiseCompressor(Compressor):
         self.attention_layers = frozenset().union(*(c.attention_layers for c in self.rows))
         self.kv_layers = frozenset().union(*(c.kv_layers for c in self.rows))
         self.probs_beside_sdpa = any(c.probs_beside_sdpa for c in self.rows)
+        self.needs_frames = any(c.needs_frames for c in self.rows)
 
     def check_model(self, num_layers: int) -> None:
         for c in self.rows:

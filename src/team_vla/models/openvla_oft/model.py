@@ -73,6 +73,8 @@ class LanguageModel(nn.Module):
 class OpenVLAOFT(CompressorHost, nn.Module):
     """The clean-room OpenVLA-OFT policy."""
 
+    passes_frames = True  # the forward recovers the 0-255 frames from its pixel values
+
     def __init__(self, config: OFTConfig) -> None:
         super().__init__()
         self.config = config
@@ -262,7 +264,8 @@ class OpenVLAOFT(CompressorHost, nn.Module):
                 raise ValueError(f"input_ids row {i} holds ids outside [0, {cfg.text.vocab_size}): {bad[:5]}")
         timing = CompressionStats()
         norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
-        frames = frames_from_pixel_values(pixel_values.to(dev), norms)  # before any cast to bf16
+        # only a method that compares frames reads them; recovered before any cast to bf16
+        frames = frames_from_pixel_values(pixel_values.to(dev), norms) if self._compressor.needs_frames else None
         pixel_values = pixel_values.to(device=dev, dtype=dtype)
         with Timer(timing, "vision", dev):
             features = self.vision_backbone(pixel_values)
