@@ -84,6 +84,9 @@ def test_official_payload_in_both_encodings_returns_predict_action(server: Serve
     assert np.array_equal(got, expected) and client.last_stats["batch_size"] == 1
     assert client.last_stats["kept_stage1"] == reference.model.last_stats.visual_after_stage1[0][0] + \
         reference.model.last_stats.visual_after_stage1[0][1]
+    ref_stats = reference.model.last_stats  # the per-layer lengths the report prices FLOPs from travel too
+    assert client.last_stats["layer_lengths"] == [[r[0] for r in ref_stats.seq_len_per_layer],
+                                                   [r[0] for r in ref_stats.kv_len_per_layer]]
     info = client.info()
     assert (info["method"], info["model_id"], info["num_images"], info["chunk"]) == ("team", "random:tiny:seed=0", 2, 8)
     assert KEY in info["unnorm_keys"] and info["auth"] is False

@@ -9,8 +9,12 @@ where the cut happens (its options, moved from the run's depth to 32 layers), th
 :func:`team_vla.bench.flops.trace_flops` on a meta-device 7B (vision towers included,
 TEAM's own matmuls included).
 
-Methods whose schedule the two counts do not determine (SparseVLM's several pruning
-points, ToMe's per-layer merges) get ``None``: no number rather than a wrong one.
+A run at the 7B depth itself (a real checkpoint, or a random model with 32 layers) stores
+what each query really ran: the tokens entering every layer and the keys each layer
+attended to. Those are priced as they are, for every method (SparseVLM's several pruning
+points, ToMe's per-layer merges and VLA-Cache's reused keys included), at the run's real
+prompt lengths. A shallower run's schedule cannot be stretched to 32 layers faithfully for
+such methods: they get ``None`` there, no number rather than a wrong one.
 Prompt length: the word-level synthetic tokenizer's count of the run's instructions
 (the real Llama tokenizer gives more; 10 more prompt tokens add 0.8 points at the paper
 budget: 42.6 % at 25 prompt tokens, 43.5 % at 35).
@@ -115,6 +119,39 @@ def flops_percent_7b(
     return sum(shares) / len(shares)
 
 
+def measured_flops_percent_7b(
+    method: str,
+    config: dict[str, Any],
+    kept_stage1: float,
+    layer_lengths: dict[str, Any],
+    instructions: Sequence[str],
+) -> float:
+    """FLOPs % of the full 7B model for a run at the 7B depth, from its measured per-layer
+    lengths (``{"seq": [...], "kv": [...]}``, means over queries, see ``mean_layer_lengths_json``).
+
+    The full model's length is the run's own non-visual tokens (layer 0's length minus the
+    visual tokens kept there) plus every patch of both views.
+    """
+    model = seven_b_model()
+    cfg = model.config
+    seq = [int(round(x)) for x in layer_lengths["seq"]]
+    kv = [int(round(x)) for x in layer_lengths.get("kv") or seq]
+    if len(seq) != SEVEN_B_DEPTH or len(kv) != SEVEN_B_DEPTH:
+        raise ValueError(f"layer_lengths needs {SEVEN_B_DEPTH} layers (the 7B depth), got {len(seq)} and {len(kv)}")
+    visual = cfg.num_images * model.vision_backbone.patches_per_image
+    non_visual = float(layer_lengths["seq"][0]) - kept_stage1
+    if non_visual < 0:
+        raise ValueError(f"layer 0 holds {layer_lengths['seq'][0]} tokens, fewer than the {kept_stage1} visual ones kept")
+    full = trace_flops(model, [int(round(non_visual + visual))] * SEVEN_B_DEPTH).total
+    flops = trace_flops(model, seq, kv_len_per_layer=kv)
+    if method == "team" and instructions:
+        hidden, actions = cfg.text.hidden_size, cfg.chunk * cfg.action_dim
+        own = [team_method_flops(instr, visual, int(round(kept_stage1)), config.get("merge_budget"), instr + actions, hidden)
+               for instr in (prompt_tokens(i)[1] for i in instructions)]
+        flops.method = sum(own) / len(own)
+    return 100.0 * flops.total / full
+
+
 def run_depth_of(model_id: str) -> int | None:
     """Backbone depth of a stored run's OpenVLA-OFT model, or None if it is not one.
 
@@ -133,10 +170,25 @@ def run_depth_of(model_id: str) -> int | None:
     return SEVEN_B_DEPTH
 
 
+def uses_measured_lengths(model_id: str, layer_lengths: dict[str, Any] | None) -> bool:
+    """True if a run's FLOPs are priced from its measured per-layer lengths (a run at the 7B depth
+    that stored them), False if from the schedule rebuilt from its two kept counts."""
+    return (run_depth_of(model_id) == SEVEN_B_DEPTH and bool(layer_lengths)
+            and len((layer_lengths or {}).get("seq") or ()) == SEVEN_B_DEPTH)
+
+
 def run_flops_percent(method: str, config: dict[str, Any], model_id: str, kept_stage1: float | None,
-                      kept_stage2: float | None, instructions: Sequence[str]) -> float | None:
-    """FLOPs % at the 7B shape of a stored run (``team-vla report``); None where it does not apply."""
+                      kept_stage2: float | None, instructions: Sequence[str],
+                      layer_lengths: dict[str, Any] | None = None) -> float | None:
+    """FLOPs % at the 7B shape of a stored run (``team-vla report``); None where it does not apply.
+
+    ``layer_lengths``: the run's measured per-layer lengths; used as they are when the run
+    had the 7B depth, else the schedule is rebuilt from the two kept counts.
+    """
     depth = run_depth_of(model_id)
     if depth is None:
         return None
+    if kept_stage1 is not None and uses_measured_lengths(model_id, layer_lengths):
+        assert layer_lengths is not None
+        return measured_flops_percent_7b(method, config, kept_stage1, layer_lengths, instructions)
     return flops_percent_7b(method, config, kept_stage1, kept_stage2, depth, instructions)

@@ -22,7 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from team_vla.eval.policy import PolicyInfo, QueryResult, checkpoint_fingerprint, kept_tokens, method_options
+from team_vla.eval.policy import (
+    PolicyInfo,
+    QueryResult,
+    checkpoint_fingerprint,
+    kept_tokens,
+    layer_lengths,
+    method_options,
+)
 from team_vla.eval.protocol import ACTION_DIM, PolicyInput, check_chunk
 
 __all__ = ["RANDOM_PI0_MODELS", "PI0_MODELS", "REPLAN_STEPS", "Pi0Policy", "build_pi0_policy", "pi0_action_transform"]
@@ -61,7 +68,7 @@ class Pi0Policy:
         stats = getattr(self.model, "last_stats", None)
         s1, s2 = kept_tokens(stats)
         timings = dict(getattr(stats, "timings_ms", {}) or {})
-        return QueryResult(check_chunk(actions[: self.replan_steps]), latency, s1, s2, timings)
+        return QueryResult(check_chunk(actions[: self.replan_steps]), latency, s1, s2, timings, layer_lengths(stats))
 
 
 def build_pi0_policy(

@@ -20,6 +20,10 @@ import numpy as np
 
 from team_vla.eval.protocol import PolicyInput, check_chunk
 
+#: (tokens entering each backbone layer, keys each layer's queries attended to); 0, 0 for a
+#: layer the method skipped
+LayerLengths = tuple[tuple[int, ...], tuple[int, ...]]
+
 #: the backbone depth the paper's presets were tuned for (Llama-2-7B)
 PRESET_DEPTH = 32
 RANDOM_MODELS = ("tiny",)
@@ -34,6 +38,9 @@ class QueryResult:
     kept_stage1: float | None = None  # visual tokens entering layer 0 (all views)
     kept_stage2: float | None = None  # visual tokens after the mid-backbone merge
     timings_ms: dict[str, float] = field(default_factory=dict)
+    #: (tokens entering each backbone layer, keys each layer attended to), this query's row;
+    #: what ``team-vla report`` prices any method's FLOPs from (see :func:`layer_lengths`)
+    layer_lengths: LayerLengths | None = None
 
 
 class Policy(Protocol):
@@ -80,6 +87,18 @@ def kept_tokens(stats: Any, row: int = 0) -> tuple[float | None, float | None]:
     return s1, s2
 
 
+def layer_lengths(stats: Any, row: int = 0) -> LayerLengths | None:
+    """Sample ``row``'s per-layer sequence and key lengths from a ``CompressionStats``
+    (None when the forward recorded none, e.g. a model whose loop does not trace them)."""
+    seq = getattr(stats, "seq_len_per_layer", None) or []
+    if not seq or any(len(layer) <= row for layer in seq):
+        return None
+    kv = getattr(stats, "kv_len_per_layer", None) or []
+    lengths = tuple(int(layer[row]) for layer in seq)
+    keys = tuple(int(layer[row]) for layer in kv) if len(kv) == len(seq) and all(len(k) > row for k in kv) else lengths
+    return lengths, keys
+
+
 class OFTPolicy:
     """An ``OpenVLAOFT``-like model behind the :class:`Policy` interface."""
 
@@ -107,7 +126,7 @@ class OFTPolicy:
         observe = getattr(getattr(self.model, "compressor", None), "observe_actions", None)
         if observe is not None:  # methods that follow the robot's motion (SpecPrune-VLA's velocity switch)
             observe(chunk)
-        return QueryResult(chunk, latency, s1, s2, timings)
+        return QueryResult(chunk, latency, s1, s2, timings, layer_lengths(stats))
 
 
 # ---------------------------------------------------------------------- construction

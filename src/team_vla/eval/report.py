@@ -111,6 +111,7 @@ def summarize(store: ResultStore | MergedResults) -> dict[str, Any]:
                 "tasks": task_entries,
             }
         )
+        out[-1]["layer_lengths"] = _layer_lengths(finished)
         out[-1]["flops_percent_7b"] = _flops_7b(out[-1], finished)
     paths = getattr(store, "paths", [store.path])  # several when merged
     return {"database": str(store.path), "databases": [str(p) for p in paths], "runs": out}
@@ -122,7 +123,35 @@ def _flops_7b(run: dict[str, Any], finished: list[Any]) -> float | None:
 
     total = run["suite_total"]
     return run_flops_percent(run["method"], run["config"], run["model_id"], total["kept_stage1"],
-                             total["kept_stage2"], [r["instruction"] for r in finished])
+                             total["kept_stage2"], [r["instruction"] for r in finished], run["layer_lengths"])
+
+
+def _layer_lengths(rows: list[Any]) -> dict[str, Any] | None:
+    """Per-layer (tokens, keys) means over every query of the run, or None unless every
+    episode stored them (episodes written before schema 3, or through a policy that traces
+    none, have none: a mean over some of the queries would not match the kept counts)."""
+    seq_sum: list[float] | None = None
+    kv_sum: list[float] | None = None
+    queries = 0
+    for r in rows:
+        raw = _column(r, "layer_lengths_json")
+        if not raw:
+            if int(r["num_queries"] or 0) == 0:
+                continue  # an episode that never queried (it raised first) measured nothing
+            return None
+        entry = json.loads(raw)
+        n = int(entry["queries"])
+        if seq_sum is None:
+            seq_sum, kv_sum = [0.0] * len(entry["seq"]), [0.0] * len(entry["kv"])
+        assert kv_sum is not None
+        if len(entry["seq"]) != len(seq_sum) or len(entry["kv"]) != len(kv_sum):
+            return None  # episodes of different depths under one run key: nothing to average
+        seq_sum = [a + n * float(b) for a, b in zip(seq_sum, entry["seq"])]
+        kv_sum = [a + n * float(b) for a, b in zip(kv_sum, entry["kv"])]
+        queries += n
+    if seq_sum is None or kv_sum is None or queries == 0:
+        return None
+    return {"queries": queries, "seq": [x / queries for x in seq_sum], "kv": [x / queries for x in kv_sum]}
 
 
 def _agg_dict(agg: Aggregate) -> dict[str, Any]:
@@ -179,9 +208,13 @@ def _table(rows: list[tuple[str, ...]], right: set[int]) -> list[str]:
 
 
 def _flops_text(run: dict[str, Any]) -> str:
+    from team_vla.bench.projection import uses_measured_lengths
+
     value = run.get("flops_percent_7b")
     if value is not None:
-        return f"{value:.1f} % of the full model (vision towers included)"
+        source = ("from each layer's measured token counts" if uses_measured_lengths(run["model_id"], run.get("layer_lengths"))
+                  else "from the kept counts")
+        return f"{value:.1f} % of the full model (vision towers included; {source})"
     return "- (not an OpenVLA-OFT run, no kept tokens, or a method whose schedule two counts do not fix)"
 
 

@@ -16,7 +16,7 @@ from typing import Any, Callable
 import numpy as np
 
 from team_vla.eval.interrupts import checkpoint
-from team_vla.eval.policy import Policy
+from team_vla.eval.policy import LayerLengths, Policy
 from team_vla.eval.protocol import (
     AGENT_VIEW_KEY,
     NOOP_ACTION,
@@ -38,6 +38,7 @@ class EpisodeResult:
     kept_stage1: list[float] = field(default_factory=list)  # one per query (when reported)
     kept_stage2: list[float] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)  # summed over queries
+    layer_lengths: list[LayerLengths] = field(default_factory=list)  # one per query (when reported)
     wall_s: float = 0.0
 
     @property
@@ -162,6 +163,8 @@ def _rollout(
                 result.kept_stage1.append(q.kept_stage1)
             if q.kept_stage2 is not None:
                 result.kept_stage2.append(q.kept_stage2)
+            if q.layer_lengths is not None:
+                result.layer_lengths.append(q.layer_lengths)
             for k, v in q.timings_ms.items():
                 result.timings_ms[k] = result.timings_ms.get(k, 0.0) + float(v)
         action = transform(queue.popleft())

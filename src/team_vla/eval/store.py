@@ -22,11 +22,11 @@ import socket
 import sqlite3
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 #: columns each schema version added, in order; older files are upgraded in place on open
 _MIGRATIONS: dict[int, list[str]] = {
     2: [
@@ -34,6 +34,7 @@ _MIGRATIONS: dict[int, list[str]] = {
         "ALTER TABLE episodes ADD COLUMN error_type TEXT",
         "ALTER TABLE episodes ADD COLUMN error_message TEXT",
     ],
+    3: ["ALTER TABLE episodes ADD COLUMN layer_lengths_json TEXT"],
 }
 
 _SCHEMA = """
@@ -86,6 +87,7 @@ CREATE TABLE IF NOT EXISTS episodes (
     finished_at TEXT,
     error_type TEXT,
     error_message TEXT,
+    layer_lengths_json TEXT,  -- per-layer means of the queries' (tokens, keys): report's FLOPs
     PRIMARY KEY (run_key, task_id, trial)
 );
 """
@@ -93,6 +95,20 @@ CREATE TABLE IF NOT EXISTS episodes (
 
 def now_utc() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def mean_layer_lengths_json(per_query: Sequence[tuple[Sequence[int], Sequence[int]]] | None) -> str | None:
+    """``{"queries": n, "seq": [...], "kv": [...]}``: the per-layer means of an episode's
+    queries' (sequence lengths, key lengths), or None without any."""
+    if not per_query:
+        return None
+    depths = {len(seq) for seq, _ in per_query} | {len(kv) for _, kv in per_query}
+    if len(depths) != 1:
+        raise ValueError(f"layer_lengths of one episode must all have the same depth, got depths {sorted(depths)}")
+    seq = np.mean(np.array([s for s, _ in per_query], dtype=np.float64), axis=0)
+    kv = np.mean(np.array([k for _, k in per_query], dtype=np.float64), axis=0)
+    return json.dumps({"queries": len(per_query), "seq": [round(float(x), 3) for x in seq],
+                       "kv": [round(float(x), 3) for x in kv]})
 
 
 def latency_stats(values: Iterable[float]) -> dict[str, float | int | None]:
@@ -338,12 +354,15 @@ class ResultStore:
         wall_s: float | None = None,
         video_path: str | None = None,
         error: BaseException | None = None,
+        layer_lengths: Sequence[tuple[Sequence[int], Sequence[int]]] | None = None,
     ) -> bool:
         """Store an episode's outcome; False if another process already finished it.
 
         ``error``: the exception the episode raised; it is stored (type and message) and the
         episode counts as a failure whatever ``success`` says. An error that stands for
         another process's exception names the original type in its ``error_type`` attribute.
+        ``layer_lengths``: each query's (tokens entering each backbone layer, keys attended),
+        stored as their per-layer means (what ``team-vla report`` prices FLOPs from).
         """
         lat = latency_stats(latencies_ms)
         error_type = None if error is None else str(getattr(error, "error_type", None) or type(error).__name__)
@@ -354,7 +373,7 @@ class ResultStore:
             cur = self.conn.execute(
                 "UPDATE episodes SET status='finished', success=?, steps=?, num_queries=?, latency_mean_ms=?, "
                 "latency_p50_ms=?, latency_p90_ms=?, latencies_ms=?, kept_stage1_mean=?, kept_stage2_mean=?, "
-                "timings_ms=?, wall_s=?, video_path=?, finished_at=?, error_type=?, error_message=? "
+                "timings_ms=?, wall_s=?, video_path=?, finished_at=?, error_type=?, error_message=?, layer_lengths_json=? "
                 "WHERE run_key=? AND task_id=? AND trial=? AND status='started'",
                 (
                     int(bool(success)),
@@ -372,6 +391,7 @@ class ResultStore:
                     now_utc(),
                     error_type,
                     error_message,
+                    mean_layer_lengths_json(layer_lengths),
                     run_key,
                     task_id,
                     trial,

@@ -70,6 +70,7 @@ def stats_header(answer: Answer) -> str:
             "batch_size": answer.batch_size,
             "forward_ms": round(answer.forward_ms, 3),
             "timings_ms": {k: round(v, 3) for k, v in answer.timings_ms.items()},
+            "layer_lengths": answer.layer_lengths,
         },
         separators=(",", ":"),
     )

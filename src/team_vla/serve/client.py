@@ -144,7 +144,15 @@ class RemotePolicy:
         self._first = False
         stats = self.client.last_stats
         timings = {k: float(v) for k, v in (stats.get("timings_ms") or {}).items()}
-        return QueryResult(check_chunk(chunk), latency, stats.get("kept_stage1"), stats.get("kept_stage2"), timings)
+        return QueryResult(check_chunk(chunk), latency, stats.get("kept_stage1"), stats.get("kept_stage2"), timings,
+                           _layer_lengths(stats.get("layer_lengths")))
+
+
+def _layer_lengths(value: Any) -> Any:
+    """The server's ``[[seq...], [kv...]]`` as the tuples a ``QueryResult`` holds (None if absent)."""
+    if not value or len(value) != 2:
+        return None
+    return tuple(int(x) for x in value[0]), tuple(int(x) for x in value[1])
 
 
 def suite_key(keys: Sequence[str], suite: str) -> str:

@@ -30,7 +30,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from team_vla.compress.base import Compressor
-from team_vla.eval.policy import kept_tokens
+from team_vla.eval.policy import LayerLengths, kept_tokens, layer_lengths
 from team_vla.serve.rows import RowwiseCompressor, is_stateless
 from team_vla.serve.wire import ActRequest, RequestError
 
@@ -49,6 +49,7 @@ class Answer:
     kept_stage1: float | None = None
     kept_stage2: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
+    layer_lengths: LayerLengths | None = None  # this row's (tokens per layer, keys per layer)
 
 
 class ModelError(RuntimeError):
@@ -143,7 +144,8 @@ class Engine:
             row = i if shared else 0
             s1, s2 = kept_tokens(stats, row)
             timings = dict(getattr(self.model.last_stats, "timings_ms", {}) or {})
-            answers.append(Answer(np.asarray(actions[i], dtype=np.float64), len(requests), forward_ms, s1, s2, timings))
+            answers.append(Answer(np.asarray(actions[i], dtype=np.float64), len(requests), forward_ms, s1, s2, timings,
+                                  layer_lengths(stats, row)))
         return answers
 
 
