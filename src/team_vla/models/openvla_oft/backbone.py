@@ -25,7 +25,6 @@ its own key-padding mask for that layer; the queries stay the state's tokens. Th
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import replace
 from typing import Callable
 
@@ -33,7 +32,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
+from team_vla.compress.base import CompressionStats, Compressor, SequenceState
+from team_vla.compress.loop import WhenReplaced, run_layers
 from team_vla.models.openvla_oft.config import LlamaTextConfig
 
 __all__ = [
@@ -233,52 +233,35 @@ class LlamaBackbone(nn.Module):
     def forward(
         self, state: SequenceState, compressor: Compressor, layer_stats: CompressionStats | None = None
     ) -> SequenceState:
-        """Run the compressor contract over all layers; returns the state after the final norm.
+        """Run the compressor contract over all layers (``compress.loop.run_layers``); returns
+        the state after the final norm.
 
         ``layer_stats``: when given, the wall time of each layer (hook included) is added
         under ``backbone.layerNN`` (for benchmarks; synchronises CUDA per layer).
         """
         cfg = self.cfg
-        compressor.begin(state)
-        state = compressor.before_backbone(state)
-        pos_seen: Tensor | None = None
-        layout_seen = None
-        bias_seen: Tensor | None = None
-        cos = sin = None
-        masks: tuple[Tensor | None, Tensor | None] = (None, None)
-        for i, layer in enumerate(self.layers):
-            timer = (
-                Timer(layer_stats, f"backbone.layer{i:02d}", state.hidden.device)
-                if layer_stats is not None
-                else contextlib.nullcontext()
-            )
-            with timer:
-                state = compressor.before_layer(i, state)
-                if i in compressor.skip_layers:  # a removed layer: identity, no compute
-                    compressor.stats.seq_len_per_layer.append([0] * state.layout.batch_size)
-                    compressor.stats.kv_len_per_layer.append([0] * state.layout.batch_size)
-                    continue
-                compressor.stats.seq_len_per_layer.append(state.layout.lengths().tolist())
-                if state.position_ids is not pos_seen:  # re-derive RoPE only when a hook changed S
-                    cos, sin = rope_cos_sin(state.position_ids, cfg.head_dim, cfg.rope_theta, state.hidden.dtype)
-                    pos_seen = state.position_ids
-                if state.layout is not layout_seen or state.attention_bias is not bias_seen:
-                    masks = key_padding_masks(state.layout.valid, state.hidden.dtype, state.attention_bias)
-                    layout_seen, bias_seen = state.layout, state.attention_bias
-                want = i in compressor.attention_layers
-                keys_seen: list[list[int]] = []
-                hook = _kv_hook(compressor, i, state, keys_seen) if i in compressor.kv_layers else None
-                if hook is not None and state.attention_bias is not None:
-                    hook = _no_bias_with_extended_keys(hook)
-                hidden, probs = layer(state.hidden, cos, sin, masks, want_probs=want, kv_hook=hook,
-                                      probs_beside=compressor.probs_beside_sdpa)
-                compressor.stats.kv_len_per_layer.append(
-                    keys_seen[0] if keys_seen else compressor.stats.seq_len_per_layer[-1]
-                )
-                state = replace(state, hidden=hidden)
-                if want:
-                    compressor.after_attention(i, probs, state)
-        compressor.end(state)
+        dtype = state.hidden.dtype
+        rope = WhenReplaced(lambda pos: rope_cos_sin(pos, cfg.head_dim, cfg.rope_theta, dtype))
+        masks = WhenReplaced(lambda layout, bias: key_padding_masks(layout.valid, dtype, bias))
+
+        def step(i: int, state: SequenceState, want: bool) -> tuple[SequenceState, Tensor | None, bool]:
+            if i in compressor.skip_layers:  # a removed layer: identity, no compute
+                compressor.stats.seq_len_per_layer.append([0] * state.layout.batch_size)
+                compressor.stats.kv_len_per_layer.append([0] * state.layout.batch_size)
+                return state, None, False
+            compressor.stats.seq_len_per_layer.append(state.layout.lengths().tolist())
+            cos, sin = rope(state.position_ids)
+            keys_seen: list[list[int]] = []
+            hook = _kv_hook(compressor, i, state, keys_seen) if i in compressor.kv_layers else None
+            if hook is not None and state.attention_bias is not None:
+                hook = _no_bias_with_extended_keys(hook)
+            hidden, probs = self.layers[i](state.hidden, cos, sin, masks(state.layout, state.attention_bias),
+                                           want_probs=want, kv_hook=hook, probs_beside=compressor.probs_beside_sdpa)
+            stats = compressor.stats
+            stats.kv_len_per_layer.append(keys_seen[0] if keys_seen else stats.seq_len_per_layer[-1])
+            return replace(state, hidden=hidden), probs, False
+
+        state = run_layers(state, compressor, len(self.layers), step, layer_stats, "backbone")
         return replace(state, hidden=self.norm(state.hidden))
 
 

@@ -20,14 +20,14 @@ The maths, as openpi's patched ``modeling_gemma`` runs it (golden README):
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
+from team_vla.compress.base import CompressionStats, Compressor, SequenceState
+from team_vla.compress.loop import WhenReplaced, run_layers
 from team_vla.models.pi0.config import GemmaConfig
 
 __all__ = [
@@ -209,66 +209,55 @@ class PrefixGemma(nn.Module):
         prefix's hidden states (golden README).
         """
         cfg = self.cfg
-        compressor.begin(state)
-        state = compressor.before_backbone(state)
+        dtype = state.hidden.dtype
+        rope = WhenReplaced(lambda pos: rope_cos_sin(pos, cfg.head_dim, cfg.rope_theta, dtype))
+        masks = WhenReplaced(lambda layout, bias: key_mask(layout.valid, bias, dtype))
+        valid = WhenReplaced(lambda layout: layout.valid)
         kv: list[PrefixKV] = []
-        pos_seen: Tensor | None = None
-        layout_seen = None
-        cos = sin = mask = valid = None
-        bias_seen: Tensor | None = None
-        skip = getattr(compressor, "skip_layers", frozenset())
         last = len(self.layers) - 1
-        for i, layer in enumerate(self.layers):
-            timer = (
-                Timer(layer_stats, f"prefix.layer{i:02d}", state.hidden.device)
-                if layer_stats is not None
-                else contextlib.nullcontext()
-            )
-            with timer:
-                state = compressor.before_layer(i, state)
-                compressor.stats.seq_len_per_layer.append(state.layout.lengths().tolist())
-                if state.position_ids is not pos_seen:
-                    cos, sin = rope_cos_sin(state.position_ids, cfg.head_dim, cfg.rope_theta, state.hidden.dtype)
-                    pos_seen = state.position_ids
-                bias = getattr(state, "attention_bias", None)
-                if state.layout is not layout_seen or bias is not bias_seen:
-                    valid = state.layout.valid
-                    mask = key_mask(valid, bias, state.hidden.dtype)
-                    layout_seen, bias_seen = state.layout, bias
-                want = i in compressor.attention_layers
-                x = state.hidden
-                h, _ = layer.input_layernorm(x)
-                k, v = layer.self_attn.kv(h, cos, sin)
-                if i in compressor.kv_layers:
-                    out = compressor.transform_kv(i, k, v, state)
-                    if len(out) != 2:
-                        raise ValueError(
-                            f"method {compressor.name!r} returns an extended key set from transform_kv (KV reuse), "
-                            "which pi0's prefix does not support (the action expert reads each layer's K/V)"
-                        )
-                    k2, v2 = out
-                    if k2.shape != k.shape or v2.shape != v.shape:
-                        raise ValueError(
-                            f"transform_kv must keep key/value shapes {tuple(k.shape)}, got "
-                            f"{tuple(k2.shape)}/{tuple(v2.shape)}"
-                        )
-                    k, v = k2, v2
-                kv.append(PrefixKV(k, v, valid, bias))
-                if i in skip:  # identity on the residual stream; the expert still reads this layer's K/V
-                    continue
-                if i == last and not (need_hidden or want):
-                    break
-                out, probs = attend(layer.self_attn.queries(h, cos, sin), k, v, mask, want)
-                x = _residual(x, layer.self_attn.output(out), None)
-                h, _ = layer.post_attention_layernorm(x)
-                x = _residual(x, layer.mlp(h), None)
-                state = replace(state, hidden=x)
-                if want:
-                    compressor.after_attention(i, probs, state)
-        compressor.end(state)
+
+        def step(i: int, state: SequenceState, want: bool) -> tuple[SequenceState, Tensor | None, bool]:
+            layer = self.layers[i]
+            lengths = state.layout.lengths().tolist()
+            compressor.stats.seq_len_per_layer.append(lengths)
+            compressor.stats.kv_len_per_layer.append(list(lengths))  # the prefix never extends its key set
+            cos, sin = rope(state.position_ids)
+            bias = state.attention_bias
+            x = state.hidden
+            h, _ = layer.input_layernorm(x)
+            k, v = layer.self_attn.kv(h, cos, sin)
+            if i in compressor.kv_layers:
+                k, v = _checked_kv(compressor, compressor.transform_kv(i, k, v, state), k, v)
+            kv.append(PrefixKV(k, v, valid(state.layout), bias))
+            if i in compressor.skip_layers:  # identity on the residual stream; the expert still reads its K/V
+                return state, None, False
+            if i == last and not (need_hidden or want):
+                return state, None, True
+            out, probs = attend(layer.self_attn.queries(h, cos, sin), k, v, masks(state.layout, bias), want)
+            x = _residual(x, layer.self_attn.output(out), None)
+            h, _ = layer.post_attention_layernorm(x)
+            x = _residual(x, layer.mlp(h), None)
+            return replace(state, hidden=x), probs, False
+
+        state = run_layers(state, compressor, len(self.layers), step, layer_stats, "prefix")
         if need_hidden:
             state = replace(state, hidden=self.norm(state.hidden)[0])
         return state, kv
+
+
+def _checked_kv(compressor: Compressor, out: tuple[Tensor, ...], k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+    """A method's ``transform_kv`` result for the prefix: same shapes, never an extended key set."""
+    if len(out) != 2:
+        raise ValueError(
+            f"method {compressor.name!r} returns an extended key set from transform_kv (KV reuse), "
+            "which pi0's prefix does not support (the action expert reads each layer's K/V)"
+        )
+    k2, v2 = out
+    if k2.shape != k.shape or v2.shape != v.shape:
+        raise ValueError(
+            f"transform_kv must keep key/value shapes {tuple(k.shape)}, got {tuple(k2.shape)}/{tuple(v2.shape)}"
+        )
+    return k2, v2
 
 
 class ExpertGemma(nn.Module):

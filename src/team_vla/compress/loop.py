@@ -1,0 +1,77 @@
+"""The layer loop every model family runs: the compressor contract, written once.
+
+OpenVLA-OFT's Llama backbone and pi0's PaliGemma prefix call a method's hooks in the same
+order: ``begin``, ``before_backbone``, then for each layer ``before_layer``, the layer, and
+``after_attention`` where the method asked for probabilities, then ``end``. Only what one
+layer computes differs between the families (OFT's layer returns hidden states, pi0's also
+hands its keys/values to the action expert); each model passes that as a ``LayerStep``.
+So a method written against one model runs on the other with the same hook order.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Any, Callable, Generic, TypeVar
+
+from torch import Tensor
+
+from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
+
+#: (layer index, state after ``before_layer``, whether the method wants this layer's
+#: attention probabilities) -> (state after the layer, the (B, H, S, S_k) probabilities or
+#: None for a layer that ran no attention, True to stop after this layer)
+LayerStep = Callable[[int, SequenceState, bool], "tuple[SequenceState, Tensor | None, bool]"]
+
+T = TypeVar("T")
+
+
+def run_layers(
+    state: SequenceState,
+    compressor: Compressor,
+    num_layers: int,
+    step: LayerStep,
+    layer_stats: CompressionStats | None = None,
+    label: str = "backbone",
+) -> SequenceState:
+    """Run ``num_layers`` layers under ``compressor``'s hooks; the state after the last one.
+
+    ``layer_stats``: when given, the wall time of each layer (hooks included) is added under
+    ``<label>.layerNN`` (benchmarks; synchronises CUDA per layer).
+    """
+    compressor.begin(state)
+    state = compressor.before_backbone(state)
+    for i in range(num_layers):
+        timer = (
+            Timer(layer_stats, f"{label}.layer{i:02d}", state.hidden.device)
+            if layer_stats is not None
+            else contextlib.nullcontext()
+        )
+        with timer:
+            state = compressor.before_layer(i, state)
+            want = i in compressor.attention_layers
+            state, probs, stop = step(i, state, want)
+            if want and probs is not None:
+                compressor.after_attention(i, probs, state)
+        if stop:
+            break
+    compressor.end(state)
+    return state
+
+
+class WhenReplaced(Generic[T]):
+    """A value derived from some objects, recomputed only when one of them is replaced by
+    another object: RoPE tables when a hook changed the positions, key masks when it changed
+    the layout. Identity, not equality: comparing tensors would cost what it saves."""
+
+    def __init__(self, derive: Callable[..., T]) -> None:
+        self._derive = derive
+        self._inputs: tuple[Any, ...] | None = None
+        self._value: T | None = None
+
+    def __call__(self, *inputs: Any) -> T:
+        if self._inputs is None or len(inputs) != len(self._inputs) or any(
+            a is not b for a, b in zip(inputs, self._inputs)
+        ):
+            self._value = self._derive(*inputs)
+            self._inputs = inputs
+        return self._value  # type: ignore[return-value]
