@@ -406,6 +406,40 @@ def test_episode_errors_in_actors_are_stored_failures_and_an_abort_stops_the_run
     assert _status(db)[3] == (3, "finished", 2) and episode_rows(db)[3]["success"] == 1
 
 
+class TaggedPolicy(ScriptedPolicy):
+    """Succeeds like ScriptedPolicy, and notes in ``folder`` which "server" answered each trial;
+    its first answer waits (60 s at most) until the other tag has answered too, so the actor
+    that starts first cannot run every episode before the second one is up."""
+
+    def __init__(self, tag: str, other: str, folder: str) -> None:
+        super().__init__(frozenset(), frozenset(), frozenset(), os.path.join(folder, "no"))
+        self.tag, self.other, self.folder = tag, other, folder
+
+    def query(self, inputs: Any, instruction: str) -> QueryResult:
+        with open(os.path.join(self.folder, self.tag), "a") as f:
+            f.write(f"{int(inputs.proprio[0])}\n")
+        end = time.monotonic() + 60
+        while not os.path.exists(os.path.join(self.folder, self.other)) and time.monotonic() < end:
+            time.sleep(0.05)
+        return super().query(inputs, instruction)
+
+
+def test_workers_take_the_policy_servers_in_turn(cluster: str, tmp_path: Path, fake_task: TaskInfo) -> None:
+    """`--server A --server B --workers 2`: one factory per server, one server per actor, one run."""
+    factories = [functools.partial(TaggedPolicy, tag, other, str(tmp_path)) for tag, other in (("a", "b"), ("b", "a"))]
+    db = tmp_path / "r.sqlite"
+    with ResultStore(db) as store:
+        outcome = run_eval_ray(EvalPlan(suite="libero_spatial", tasks=(0,), trials=6), factories, store,
+                               version=team_vla.__version__, options=RayOptions(workers=2), progress=False,
+                               env_factory=FakeEnv, tasks=[fake_task])
+    assert (outcome.ran, outcome.successes) == (6, 6)
+    answered = {tag: (tmp_path / tag).read_text().split() for tag in ("a", "b")}
+    assert answered["a"] and answered["b"]  # both servers were used
+    rows = episode_rows(db)
+    pids = {tag: {r["pid"] for r in rows if str(r["trial"]) in trials} for tag, trials in answered.items()}
+    assert len(pids["a"]) == len(pids["b"]) == 1 and pids["a"] != pids["b"]  # each actor kept its own server
+
+
 def test_ctrl_c_on_the_driver_leaves_the_episode_in_flight_to_be_rerun(
     cluster: str, tmp_path: Path, fake_task: TaskInfo
 ) -> None:

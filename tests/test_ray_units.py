@@ -55,6 +55,24 @@ def test_bad_ray_options_are_one_line_errors(
     assert err.startswith("team-vla: error: ") and message in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize(
+    ("servers", "ray", "message"),
+    [
+        (("http://a:1", "http://b:2"), (), "--server given 2 times: several servers need --ray"),
+        (("http://a:1", "http://a:1"), ("--ray",), "--server: the same URL given twice"),
+    ],
+)
+def test_several_servers_need_ray_and_distinct_urls(
+    servers: tuple[str, ...], ray: tuple[str, ...], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["eval", "--suite", "libero_spatial", "--tasks", "0", "--trials", "1", "--db", str(tmp_path / "r.sqlite"),
+            *[a for url in servers for a in ("--server", url)], *ray]
+    assert cli.main(args) == cli.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.startswith("team-vla: error: ") and message in err and "Traceback" not in err
+    assert not (tmp_path / "r.sqlite").exists()
+
+
 def test_ray_address_forms_parse() -> None:
     parser = cli.build_parser()
     assert parser.parse_args(_eval_args("--ray")).ray == "local"

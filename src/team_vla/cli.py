@@ -144,7 +144,11 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument(
         "--random-model", metavar="NAME", help="random weights, no files needed: 'tiny' (OFT), 'pi0-tiny', 'pi05-tiny'"
     )
-    model.add_argument("--server", metavar="URL", help="query a policy served by 'team-vla serve' at URL (sim runs here)")
+    model.add_argument(
+        "--server", metavar="URL", action="append",
+        help="query a policy served by 'team-vla serve' at URL (sim runs here); with --ray, repeat it to spread the "
+        "workers over several servers of the same policy",
+    )
     ev.add_argument("--token-file", default=None, help="with --server: file holding the server's bearer token")
     ev.add_argument("--model", default="oft", help="model family: 'oft' (default), 'pi0' or 'pi05' (openpi protocol)")
     ev.add_argument("--tokenizer", metavar="FILE", default=None, help="pi0: PaliGemma tokenizer.model if the folder has none")
@@ -222,10 +226,25 @@ def _check_device(device: str, here: bool = True) -> None:
             raise CliError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) (0-based)")
 
 
+def _normalise_servers(args: argparse.Namespace) -> None:
+    """``--server`` (repeatable) -> ``args.servers`` (every URL) and ``args.server`` (the first,
+    or None): one server for a local run, several only for Ray workers to share."""
+    given = getattr(args, "server", None)
+    servers = list(given) if isinstance(given, (list, tuple)) else ([given] if given else [])
+    if len(set(servers)) != len(servers):
+        raise CliError(f"--server: the same URL given twice ({', '.join(servers)})")
+    if len(servers) > 1 and getattr(args, "ray", None) is None:
+        raise CliError(f"--server given {len(servers)} times: several servers need --ray (its workers share them); "
+                       "a local run queries one")
+    args.servers = servers
+    args.server = servers[0] if servers else None
+
+
 def validate_eval_args(args: argparse.Namespace) -> Any:
     """Check everything cheap before LIBERO or a model is loaded; returns the EvalPlan."""
     from team_vla.eval.runner import EvalPlan
 
+    _normalise_servers(args)
     if args.suite not in SUITES:
         raise CliError(f"--suite {args.suite!r}: unknown suite; expected one of {', '.join(SUITES)}")
     spec = SUITES[args.suite]

@@ -292,15 +292,18 @@ class _Pool:
     """The actors: start, replace a dead one, check that they all evaluate the same thing."""
 
     def __init__(
-        self, ray: Any, suite: str, make_policy: Callable[[], Any], options: RayOptions, limit: int,
-        worker_args: tuple[Any, ...] = (),
+        self, ray: Any, suite: str, make_policy: Callable[[], Any] | Sequence[Callable[[], Any]], options: RayOptions,
+        limit: int, worker_args: tuple[Any, ...] = (),
     ) -> None:
         self.ray = ray
         self.worker_args = worker_args  # (env_factory, tasks) for tests
         self.limit = limit  # actors started in all, replacements included
         self.started = 0
         self.suite = suite
-        self.make_policy = make_policy
+        # one factory, or one per policy server: actors take them in turn (replacements too)
+        self.factories = list(make_policy) if isinstance(make_policy, (list, tuple)) else [make_policy]
+        if not self.factories:
+            raise ValueError("make_policy: expected a policy factory or a non-empty list of them")
         self.actor_class = ray.remote(EpisodeWorker).options(
             num_cpus=options.cpus_per_worker, num_gpus=options.gpus_per_worker, max_restarts=0, max_task_retries=0
         )
@@ -311,8 +314,9 @@ class _Pool:
     def start(self) -> _Slot:
         if self.started >= self.limit:
             raise WorkerStartError(f"Ray workers keep dying ({self.started} started in all): stopping")
+        make_policy = self.factories[self.started % len(self.factories)]
         self.started += 1
-        slot = _Slot(self.actor_class.remote(self.suite, self.make_policy, *self.worker_args))
+        slot = _Slot(self.actor_class.remote(self.suite, make_policy, *self.worker_args))
         self.slots.append(slot)
         self.hello_refs[slot.actor.hello.remote()] = slot
         return slot
@@ -372,7 +376,7 @@ def actor_died_errors(ray: Any) -> tuple[type[BaseException], ...]:
 
 def run_eval_ray(
     plan: Any,
-    make_policy: Callable[[], Any],
+    make_policy: Callable[[], Any] | Sequence[Callable[[], Any]],
     store: Any,
     *,
     version: str,
@@ -387,7 +391,8 @@ def run_eval_ray(
     """Run the plan's unfinished episodes on Ray actors; store each as it comes back.
 
     Ray must be initialised (:func:`connect`). ``make_policy`` is a picklable callable
-    that builds the policy on an actor. ``on_episode(key, outcome)`` is called after each
+    that builds the policy on an actor, or a list of them (one per policy server): actors
+    take them in turn, and every actor must report the same policy. ``on_episode(key, outcome)`` is called after each
     episode is stored (the outcome carries the answered action chunks). ``env_factory`` and
     ``tasks`` replace LIBERO's on the actors (tests), as in ``run_eval``; an episode whose
     worker died ``max_worker_deaths`` times is stored as a ``WorkerDied`` failure. Returns the
@@ -609,11 +614,13 @@ def check_ray_args(args: argparse.Namespace) -> RayOptions | None:
     )
 
 
-def policy_factory(args: argparse.Namespace, suite: str) -> Callable[[], Any]:
+def policy_factory(args: argparse.Namespace, suite: str) -> Callable[[], Any] | list[Callable[[], Any]]:
     """A picklable callable that builds, on an actor, the policy ``team-vla eval`` would build.
 
-    With ``--server`` the driver asks the server's ``/info`` first (a bad URL, token or
-    method fails here, before any actor starts) and each actor gets its own client.
+    With ``--server`` the driver asks each server's ``/info`` first (a bad URL, token or
+    method, or servers of different policies, fail here, before any actor starts) and each
+    actor gets its own client: with several servers, one factory per server, which the
+    actors take in turn.
     """
     if args.server is not None:
         from team_vla.serve.client import remote_policy, remote_policy_from_args
@@ -621,7 +628,8 @@ def policy_factory(args: argparse.Namespace, suite: str) -> Callable[[], Any]:
 
         remote_policy_from_args(args, suite)  # CliError now, not in every actor
         token = read_token(args.token_file) if args.token_file is not None else None
-        return functools.partial(remote_policy, args.server, suite=suite, unnorm_key=args.unnorm_key, token=token)
+        return [functools.partial(remote_policy, url, suite=suite, unnorm_key=args.unnorm_key, token=token)
+                for url in server_urls(args)]
     if args.model in ("pi0", "pi05") or (args.random_model or "").startswith("pi0"):
         from team_vla.eval.pi0_policy import build_pi0_policy
 
@@ -636,6 +644,11 @@ def policy_factory(args: argparse.Namespace, suite: str) -> Callable[[], Any]:
         build_policy, suite=suite, checkpoint=args.checkpoint, random_model=args.random_model, method=args.method,
         preset=args.preset, options=args.options, device=args.device, dtype=args.dtype, unnorm_key=args.unnorm_key,
     )
+
+
+def server_urls(args: argparse.Namespace) -> list[str]:
+    """Every ``--server`` URL given (``args.servers`` after ``validate_eval_args``)."""
+    return list(getattr(args, "servers", None) or ([args.server] if args.server else []))
 
 
 def cmd_eval_ray(args: argparse.Namespace) -> int:

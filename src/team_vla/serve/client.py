@@ -205,9 +205,10 @@ def check_eval_server_args(args: Any) -> None:
         raise CliError("--dtype does not apply with --server: the server's dtype is used")
     if args.device != "cpu":
         raise CliError("--device does not apply with --server: the model runs on the server's device")
-    parts = urlsplit(args.server if "://" in args.server else f"http://{args.server}")
-    if parts.scheme not in ("http", "https") or not parts.hostname:
-        raise CliError(f"--server {args.server!r}: expected a URL like http://127.0.0.1:8777")
+    for url in getattr(args, "servers", None) or [args.server]:
+        parts = urlsplit(url if "://" in url else f"http://{url}")
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise CliError(f"--server {url!r}: expected a URL like http://127.0.0.1:8777")
 
 
 def remote_policy_from_args(args: Any, suite: str) -> RemotePolicy:
@@ -216,10 +217,17 @@ def remote_policy_from_args(args: Any, suite: str) -> RemotePolicy:
     from team_vla.serve.server import read_token
 
     token = read_token(args.token_file) if args.token_file is not None else None
-    try:
-        policy = remote_policy(args.server, suite=suite, unnorm_key=args.unnorm_key, token=token)
-    except ServerError as e:
-        raise CliError(f"--server {args.server}: {e}") from e
+    policies = []
+    for url in getattr(args, "servers", None) or [args.server]:
+        try:
+            policies.append((url, remote_policy(url, suite=suite, unnorm_key=args.unnorm_key, token=token)))
+        except ServerError as e:
+            raise CliError(f"--server {url}: {e}") from e
+    first_url, policy = policies[0]
+    for url, other in policies[1:]:  # workers that share servers must all evaluate one policy
+        if other.info != policy.info:
+            raise CliError(f"--server {url} serves another policy than --server {first_url}: "
+                           f"{other.info.model_id} / {other.info.method} vs {policy.info.model_id} / {policy.info.method}")
     if args.method not in ("team", policy.info.method):
         raise CliError(f"--method {args.method}: the server runs method {policy.info.method!r}")
     return policy
