@@ -194,3 +194,35 @@ def test_a_started_row_rerun_elsewhere_counts_once(tmp_path: Path) -> None:
     assert (run["suite_total"]["episodes"], run["suite_total"]["successes"]) == (2, 1)
     with open_results([a]) as single:  # one file: read as it is
         assert isinstance(single, ResultStore) and summarize(single)["runs"][0]["unfinished_episodes"] == 1
+
+
+def test_servers_of_different_policies_are_refused_before_any_actor_starts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from team_vla.eval.distributed import policy_factory
+    from team_vla.eval.policy import PolicyInfo
+    from team_vla.serve import client
+
+    served = {"http://a:1": PolicyInfo("ckpt@1", "team", None, {"tau": 1}, "cuda", "bfloat16"),
+              "http://b:2": PolicyInfo("ckpt@1", "team", None, {"tau": 1}, "cuda", "bfloat16"),
+              "http://c:3": PolicyInfo("ckpt@2", "team", None, {"tau": 1}, "cuda", "bfloat16")}
+    asked: list[str] = []
+
+    def fake_remote_policy(url: str, **_: object) -> client.RemotePolicy:
+        asked.append(url)
+        return client.RemotePolicy(client.PolicyClient(url), "libero_spatial_no_noops", served[url])
+
+    monkeypatch.setattr(client, "remote_policy", fake_remote_policy)
+    parser = cli.build_parser()
+
+    def factories(*urls: str) -> object:
+        args = parser.parse_args(["eval", "--suite", "libero_spatial", "--ray", "--db", str(tmp_path / "r.sqlite"),
+                                  *[a for u in urls for a in ("--server", u)]])
+        cli.validate_eval_args(args)
+        return policy_factory(args, "libero_spatial")
+
+    same = factories("http://a:1", "http://b:2")
+    assert [f.args[0] for f in same] == ["http://a:1", "http://b:2"]  # one factory per server, in order
+    with pytest.raises(cli.CliError, match="--server http://c:3 serves another policy than --server http://a:1"):
+        factories("http://a:1", "http://c:3")
+    assert asked == ["http://a:1", "http://b:2", "http://a:1", "http://c:3"]
