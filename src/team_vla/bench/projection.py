@@ -141,12 +141,15 @@ def measured_flops_percent_7b(
     visual = cfg.num_images * model.vision_backbone.patches_per_image
     non_visual = float(layer_lengths["seq"][0]) - kept_stage1
     if non_visual < 0:
-        raise ValueError(f"layer 0 holds {layer_lengths['seq'][0]} tokens, fewer than the {kept_stage1} visual ones kept")
+        raise ValueError(
+            f"layer 0 holds {layer_lengths['seq'][0]} tokens, fewer than the {kept_stage1} visual ones kept"
+        )
     full = trace_flops(model, [int(round(non_visual + visual))] * SEVEN_B_DEPTH).total
     flops = trace_flops(model, seq, kv_len_per_layer=kv)
     if method == "team" and instructions:
         hidden, actions = cfg.text.hidden_size, cfg.chunk * cfg.action_dim
-        own = [team_method_flops(instr, visual, int(round(kept_stage1)), config.get("merge_budget"), instr + actions, hidden)
+        budget, kept = config.get("merge_budget"), int(round(kept_stage1))
+        own = [team_method_flops(instr, visual, kept, budget, instr + actions, hidden)
                for instr in (prompt_tokens(i)[1] for i in instructions)]
         flops.method = sum(own) / len(own)
     return 100.0 * flops.total / full

@@ -392,8 +392,9 @@ def run_eval_ray(
 
     Ray must be initialised (:func:`connect`). ``make_policy`` is a picklable callable
     that builds the policy on an actor, or a list of them (one per policy server): actors
-    take them in turn, and every actor must report the same policy. ``on_episode(key, outcome)`` is called after each
-    episode is stored (the outcome carries the answered action chunks). ``env_factory`` and
+    take them in turn, and every actor must report the same policy. ``on_episode(key,
+    outcome)`` is called after each episode is stored (the outcome carries the answered
+    action chunks). ``env_factory`` and
     ``tasks`` replace LIBERO's on the actors (tests), as in ``run_eval``; an episode whose
     worker died ``max_worker_deaths`` times is stored as a ``WorkerDied`` failure. Returns the
     :class:`~team_vla.eval.runner.EvalOutcome`, as :func:`~team_vla.eval.runner.run_eval`.

@@ -212,8 +212,8 @@ def _flops_text(run: dict[str, Any]) -> str:
 
     value = run.get("flops_percent_7b")
     if value is not None:
-        source = ("from each layer's measured token counts" if uses_measured_lengths(run["model_id"], run.get("layer_lengths"))
-                  else "from the kept counts")
+        measured = uses_measured_lengths(run["model_id"], run.get("layer_lengths"))
+        source = "from each layer's measured token counts" if measured else "from the kept counts"
         return f"{value:.1f} % of the full model (vision towers included; {source})"
     return "- (not an OpenVLA-OFT run, no kept tokens, or a method whose schedule two counts do not fix)"
 
