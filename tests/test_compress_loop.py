@@ -96,3 +96,28 @@ def test_both_model_families_call_one_method_in_the_same_order() -> None:
         assert len(rec.stats.seq_len_per_layer) == len(rec.stats.kv_len_per_layer) == depth
         seen.append(depth)
     assert seen == [2, 18]  # OFT's tiny backbone and pi0's tiny prefix
+
+
+def test_a_merge_before_the_mlp_runs_per_row_in_a_rowwise_batch() -> None:
+    """ToMe (it merges in ``before_mlp``) through serve's RowwiseCompressor: each row of a
+    batch of two equals that row alone, and each MLP's token count is recorded per row."""
+    import team_vla
+    from team_vla.methods.tome import ToMeCompressor, ToMeOptions
+    from team_vla.serve.rows import RowwiseCompressor
+
+    from methods_helpers import batch_inputs, single, small_model
+
+    model = small_model(3)
+    x = batch_inputs(model, 2)
+    rows = [ToMeCompressor(ToMeOptions(r=30)), ToMeCompressor(ToMeOptions(r=30))]
+    model.compressor = RowwiseCompressor(rows)
+    batched = model.forward_tokens(**x).normalized_actions
+    mlp = model.last_stats.mlp_len_per_layer
+    seq = model.last_stats.seq_len_per_layer
+    for b in range(2):
+        team_vla.compress(model, ToMeOptions(r=30))
+        alone = model.forward_tokens(**single(x, b)).normalized_actions
+        torch.testing.assert_close(batched[b : b + 1], alone, rtol=1e-4, atol=1e-5)
+        assert [m[0] for m in model.last_stats.mlp_len_per_layer] == [m[b] for m in mlp]
+        assert [s[b] - m[b] for s, m in zip(seq, mlp)] == [30, 30, 30]
+    team_vla.compress(model, None)

@@ -304,7 +304,10 @@ def test_tome_in_the_model_removes_r_per_layer(small) -> None:
     team_vla.compress(model, "tome", r=20)
     out = model.forward_tokens(**inputs)
     lens = [row[0] for row in model.last_stats.seq_len_per_layer]
+    mlps = [row[0] for row in model.last_stats.mlp_len_per_layer]
     team_vla.compress(model, None)
     assert [a - b for a, b in zip(lens, lens[1:])] == [20] * 7
-    assert int(out.layout.visual[0].sum()) == 512 - 20 * 7 and out.actions_hidden_states.shape[1] == 56
+    # the merge sits between each layer's attention and its MLP (the code's place), the last layer's too
+    assert [a - b for a, b in zip(lens, mlps)] == [20] * 8 and mlps[:-1] == lens[1:]
+    assert int(out.layout.visual[0].sum()) == 512 - 20 * 8 and out.actions_hidden_states.shape[1] == 56
     assert np.isfinite(out.normalized_actions.numpy()).all()

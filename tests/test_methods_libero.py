@@ -30,7 +30,7 @@ CASES = {
     "fastv": (["--option", "keep=100", "--option", "query=last"], 100),
     "sparsevlm": ([], None),  # 105 kept + recycled tokens
     "efficientvla": (["--option", "alpha=0.25"], 112),
-    "tome": (["--option", "r=20"], 492),
+    "tome": (["--option", "r=20"], 472),  # both layers merge 20 before their MLP
 }
 
 

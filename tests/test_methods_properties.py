@@ -97,7 +97,7 @@ def expected_visual(method: str, opts: dict, state: SequenceState) -> int | None
         return min(keep, n)
     if method == "tome":
         left = n
-        for _ in range(DEPTH - 1):
+        for _ in range(DEPTH):  # every layer merges before its MLP
             left -= min(opts["r"], left // 2)
         return left
     return None

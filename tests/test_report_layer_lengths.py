@@ -24,7 +24,7 @@ INSTRUCTION = "put the bowl on the plate"
 
 
 def _store_run(db: Path, method: str, config: dict, model_id: str, kept: tuple[float, float],
-               lengths: list[tuple[list[int], list[int]]] | None, trial: int = 0) -> None:
+               lengths: list[tuple[list[int], list[int], list[int]]] | None, trial: int = 0) -> None:
     with ResultStore(db) as store:
         run = RunSpec("libero_10", method, config, model_id, 8, 7)
         store.ensure_run(run, "test")
@@ -40,11 +40,13 @@ def _only_run(db: Path) -> dict:
 
 
 def test_an_episode_stores_the_per_layer_means_of_its_queries() -> None:
-    got = json.loads(mean_layer_lengths_json([((10, 8), (10, 8)), ((12, 6), (12, 10))]))
-    assert got == {"queries": 2, "seq": [11.0, 7.0], "kv": [11.0, 9.0]}
+    got = json.loads(mean_layer_lengths_json([((10, 8), (10, 8), (9, 8)), ((12, 6), (12, 10), (11, 5))]))
+    assert got == {"queries": 2, "seq": [11.0, 7.0], "kv": [11.0, 9.0], "mlp": [10.0, 6.5]}
     assert mean_layer_lengths_json([]) is None
     with pytest.raises(ValueError, match="same depth"):
-        mean_layer_lengths_json([((10, 8), (10, 8)), ((12,), (12,))])
+        mean_layer_lengths_json([((10, 8), (10, 8), (10, 8)), ((12,), (12,), (12,))])
+    with pytest.raises(ValueError, match="3 series"):
+        mean_layer_lengths_json([((10, 8), (10, 8))])
 
 
 def test_measured_lengths_at_the_7b_depth_reproduce_the_rebuilt_team_schedule(tmp_path: Path) -> None:
@@ -53,26 +55,29 @@ def test_measured_lengths_at_the_7b_depth_reproduce_the_rebuilt_team_schedule(tm
     full_len = 1 + 512 + 1 + prompt + 56 + 1
     seq = token_counts(full_len, 512, 196, 80, 16, 32)
     config = {"merge_layer": 16, "merge_budget": 80}
-    _store_run(tmp_path / "r.sqlite", "team", config, "ckpt@0123456789ab", (196.0, 80.0), [(seq, seq)] * 2)
+    _store_run(tmp_path / "r.sqlite", "team", config, "ckpt@0123456789ab", (196.0, 80.0), [(seq, seq, seq)] * 2)
     run = _only_run(tmp_path / "r.sqlite")
-    assert run["layer_lengths"] == {"queries": 2, "seq": [float(x) for x in seq], "kv": [float(x) for x in seq]}
+    assert run["layer_lengths"] == {"queries": 2, **{k: [float(x) for x in seq] for k in ("seq", "kv", "mlp")}}
     rebuilt = flops_percent_7b("team", config, 196.0, 80.0, 32, [INSTRUCTION])
     assert run["flops_percent_7b"] == pytest.approx(rebuilt, rel=1e-12) and 35 < rebuilt < 50
 
 
 def test_a_7b_depth_run_of_a_progressive_method_is_priced_from_its_measured_lengths(tmp_path: Path) -> None:
-    """ToMe's per-layer merges and reused keys: exactly the trace's FLOPs over the full model's."""
+    """ToMe's per-layer merges (before each MLP) and extended keys: exactly the trace's FLOPs
+    over the full model's."""
     model = seven_b_model()
     prompt, _ = prompt_tokens(INSTRUCTION)
     non_visual = 1 + 1 + prompt + 56 + 1
     visual = [512 - 13 * i for i in range(32)]
-    q1 = ([non_visual + v for v in visual], [non_visual + 512] * 32)  # every layer attends to 512 visual keys
-    q2 = ([non_visual + v - 2 for v in visual], [non_visual + 510] * 32)
+    q1 = ([non_visual + v for v in visual], [non_visual + 512] * 32,  # every layer attends to 512 visual keys
+          [non_visual + v - 13 for v in visual])  # and its MLP runs on 13 fewer
+    q2 = ([non_visual + v - 2 for v in visual], [non_visual + 510] * 32, [non_visual + v - 15 for v in visual])
     _store_run(tmp_path / "r.sqlite", "tome", {"r": 13}, "ckpt@0123456789ab", (511.0, 108.0), [q1, q2])
     run = _only_run(tmp_path / "r.sqlite")
-    seq = [int(round((a + b) / 2)) for a, b in zip(q1[0], q2[0])]
-    kv = [int(round((a + b) / 2)) for a, b in zip(q1[1], q2[1])]
-    expected = 100 * oft_analytic_flops(model, seq, kv).total / oft_analytic_flops(model, [non_visual + 512] * 32).total
+    seq, kv, mlp = ([int(round((a + b) / 2)) for a, b in zip(x, y)] for x, y in zip(q1, q2))
+    full = oft_analytic_flops(model, [non_visual + 512] * 32).total
+    expected = 100 * oft_analytic_flops(model, seq, kv, mlp).total / full
+    assert expected < 100 * oft_analytic_flops(model, seq, kv).total / full  # the MLPs' smaller counts count
     assert run["flops_percent_7b"] == pytest.approx(expected, rel=1e-12)
     assert 50 < expected < 90
     with ResultStore(tmp_path / "r.sqlite", readonly=True) as store:
@@ -83,12 +88,12 @@ def test_a_7b_depth_run_of_a_progressive_method_is_priced_from_its_measured_leng
 
 
 def test_shallow_runs_and_runs_with_unmeasured_episodes_keep_the_rebuilt_schedule(tmp_path: Path) -> None:
-    two = ([100, 60], [100, 60])
+    two = ([100, 60], [100, 60], [100, 60])
     _store_run(tmp_path / "tiny.sqlite", "tome", {"r": 13}, "random:tiny:seed=0", (80.0, 40.0), [two] * 2)
     assert _only_run(tmp_path / "tiny.sqlite")["flops_percent_7b"] is None  # 2 layers cannot be stretched to 32
     seq = [600] * 32
     db = tmp_path / "mixed.sqlite"
-    _store_run(db, "tome", {"r": 13}, "ckpt@0123456789ab", (512.0, 512.0), [(seq, seq)] * 2, trial=0)
+    _store_run(db, "tome", {"r": 13}, "ckpt@0123456789ab", (512.0, 512.0), [(seq, seq, seq)] * 2, trial=0)
     _store_run(db, "tome", {"r": 13}, "ckpt@0123456789ab", (512.0, 512.0), None, trial=1)  # e.g. before schema 3
     run = _only_run(db)
     assert run["layer_lengths"] is None and run["flops_percent_7b"] is None

@@ -86,7 +86,8 @@ def test_official_payload_in_both_encodings_returns_predict_action(server: Serve
         reference.model.last_stats.visual_after_stage1[0][1]
     ref_stats = reference.model.last_stats  # the per-layer lengths the report prices FLOPs from travel too
     assert client.last_stats["layer_lengths"] == [[r[0] for r in ref_stats.seq_len_per_layer],
-                                                   [r[0] for r in ref_stats.kv_len_per_layer]]
+                                                   [r[0] for r in ref_stats.kv_len_per_layer],
+                                                   [r[0] for r in ref_stats.mlp_len_per_layer]]
     info = client.info()
     assert (info["method"], info["model_id"], info["num_images"], info["chunk"]) == ("team", "random:tiny:seed=0", 2, 8)
     assert KEY in info["unnorm_keys"] and info["auth"] is False

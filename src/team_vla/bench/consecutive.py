@@ -100,7 +100,8 @@ def _forward(model: Any, compressor: Any, images: list[np.ndarray], instruction:
 
 def query_flops(model: Any, compressor: Any, spec: Any, stats: Any, n_instr: int) -> float:
     """Traced FLOPs (keys attended to), the side softmax QK^T of probs-beside-SDPA methods, TEAM's own."""
-    flops = trace_flops(model, stats.seq_len_per_layer, kv_len_per_layer=stats.kv_len_per_layer).total
+    flops = trace_flops(model, stats.seq_len_per_layer, kv_len_per_layer=stats.kv_len_per_layer,
+                        mlp_len_per_layer=stats.mlp_len_per_layer).total
     d = model.config.text.hidden_size
     if compressor.probs_beside_sdpa:
         for layer in compressor.attention_layers:

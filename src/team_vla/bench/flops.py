@@ -71,15 +71,18 @@ def vit_flops(t: TowerDims) -> float:
 
 
 def llama_layer_flops(
-    n: int, hidden: int, intermediate: int, heads: int, kv_heads: int, n_keys: int | None = None
+    n: int, hidden: int, intermediate: int, heads: int, kv_heads: int, n_keys: int | None = None,
+    n_mlp: int | None = None,
 ) -> float:
     """One decoder layer at ``n`` tokens: q/o + k/v projections, SwiGLU MLP, QK^T and AV.
 
     ``n_keys``: keys the ``n`` queries attend to when a method reuses cached keys/values of
-    tokens it did not compute (VLA-Cache); None = the ``n`` tokens themselves."""
+    tokens it did not compute (VLA-Cache); None = the ``n`` tokens themselves. ``n_mlp``:
+    tokens the MLP runs on when a method merged some between attention and MLP (ToMe);
+    None = ``n``."""
     kv_dim = hidden * kv_heads // heads
     proj = 2.0 * n * (2 * hidden * hidden + 2 * hidden * kv_dim)
-    mlp = 2.0 * n * 3 * hidden * intermediate
+    mlp = 2.0 * (n if n_mlp is None else n_mlp) * 3 * hidden * intermediate
     attn = 4.0 * n * (n if n_keys is None else n_keys) * hidden
     return proj + mlp + attn
 
@@ -138,18 +141,22 @@ def analytic_flops(
     chunk: int = 8,
     action_dim: int = 7,
     kv_len_per_layer: list[int] | None = None,
+    mlp_len_per_layer: list[int] | None = None,
 ) -> StageFlops:
     """Per-stage FLOPs of one sample with the given sequence length entering each layer
-    (and, for KV reuse, the keys each layer attended to)."""
+    (and, for KV reuse, the keys each layer attended to; for a merge before the MLP, the
+    tokens each MLP ran on)."""
     vision_dim = sum(t.embed_dim for t in towers)
     patches = towers[0].patches * num_images
     keys = kv_len_per_layer if kv_len_per_layer is not None else [None] * len(seq_len_per_layer)
+    mlps = mlp_len_per_layer if mlp_len_per_layer is not None else [None] * len(seq_len_per_layer)
     return StageFlops(
         vision=num_images * sum(vit_flops(t) for t in towers),
         projector=projector_flops(patches, vision_dim, hidden),
         proprio=proprio_flops(proprio_dim, hidden),
         backbone_layers=[
-            llama_layer_flops(n, hidden, intermediate, heads, kv_heads, k) for n, k in zip(seq_len_per_layer, keys)
+            llama_layer_flops(n, hidden, intermediate, heads, kv_heads, k, m)
+            for n, k, m in zip(seq_len_per_layer, keys, mlps)
         ],
         head=head_flops(chunk, action_dim, hidden),
     )
@@ -186,7 +193,8 @@ def oft_meta_model(config: Any) -> nn.Module:
 
 
 def oft_analytic_flops(
-    model: nn.Module, seq_len_per_layer: list[int], kv_len_per_layer: list[int] | None = None
+    model: nn.Module, seq_len_per_layer: list[int], kv_len_per_layer: list[int] | None = None,
+    mlp_len_per_layer: list[int] | None = None,
 ) -> StageFlops:
     """Closed-form per-stage FLOPs of ``model`` (any device, meta included)."""
     cfg = model.config
@@ -205,6 +213,7 @@ def oft_analytic_flops(
         cfg.chunk,
         cfg.action_dim,
         kv_len_per_layer,
+        mlp_len_per_layer,
     )
 
 
@@ -227,6 +236,7 @@ def trace_flops(
     seq_len_per_layer: list[list[int]] | list[int],
     sample: int = 0,
     kv_len_per_layer: list[list[int]] | list[int] | None = None,
+    mlp_len_per_layer: list[list[int]] | list[int] | None = None,
 ) -> StageFlops:
     """Per-stage FLOPs of what a forward actually ran, from its recorded trace.
 
@@ -239,6 +249,8 @@ def trace_flops(
     (``team_method_flops`` gives TEAM's). ``kv_len_per_layer`` (``last_stats.kv_len_per_layer``)
     prices attention at the keys each layer attended to: with KV reuse (VLA-Cache) the
     computed queries still attend to every cached key. Empty or None = the queries themselves.
+    ``mlp_len_per_layer`` (``last_stats.mlp_len_per_layer``) prices each MLP at the tokens it
+    ran on (ToMe merges between attention and MLP). Empty or None = the layer's input.
     """
     depth = model.config.text.num_hidden_layers
     if len(seq_len_per_layer) != depth:
@@ -251,7 +263,12 @@ def trace_flops(
         if len(kv_len_per_layer) != depth:
             raise ValueError(f"kv_len_per_layer needs {depth} entries (one per layer), got {len(kv_len_per_layer)}")
         keys = _per_sample(kv_len_per_layer, sample, "key counts")
-    return oft_analytic_flops(model, lengths, keys)
+    mlps = None
+    if mlp_len_per_layer:
+        if len(mlp_len_per_layer) != depth:
+            raise ValueError(f"mlp_len_per_layer needs {depth} entries (one per layer), got {len(mlp_len_per_layer)}")
+        mlps = _per_sample(mlp_len_per_layer, sample, "MLP token counts")
+    return oft_analytic_flops(model, lengths, keys, mlps)
 
 
 def oft_counted_flops(model: nn.Module, seq_len_per_layer: list[int]) -> StageFlops:

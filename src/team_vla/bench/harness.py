@@ -135,7 +135,8 @@ def instruction_tokens(model: Any) -> int:
 
 def method_flops(model: Any, spec: Any, stats: Any, n_instr: int) -> float:
     """Total FLOPs of a traced forward priced at ``model``'s shape; TEAM's own matmuls added."""
-    flops = trace_flops(model, stats.seq_len_per_layer)
+    flops = trace_flops(model, stats.seq_len_per_layer, kv_len_per_layer=stats.kv_len_per_layer,
+                        mlp_len_per_layer=stats.mlp_len_per_layer)
     if isinstance(spec, TeamConfig):
         kept = sum(stats.visual_after_stage1[0]) if stats.visual_after_stage1 else stats.visual_in[0]
         flops.method = team_method_flops(

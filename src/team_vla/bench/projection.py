@@ -127,7 +127,8 @@ def measured_flops_percent_7b(
     instructions: Sequence[str],
 ) -> float:
     """FLOPs % of the full 7B model for a run at the 7B depth, from its measured per-layer
-    lengths (``{"seq": [...], "kv": [...]}``, means over queries, see ``mean_layer_lengths_json``).
+    lengths (``{"seq": [...], "kv": [...], "mlp": [...]}``, means over queries, see
+    ``mean_layer_lengths_json``; a missing ``kv`` or ``mlp`` means the sequence lengths).
 
     The full model's length is the run's own non-visual tokens (layer 0's length minus the
     visual tokens kept there) plus every patch of both views.
@@ -136,8 +137,11 @@ def measured_flops_percent_7b(
     cfg = model.config
     seq = [int(round(x)) for x in layer_lengths["seq"]]
     kv = [int(round(x)) for x in layer_lengths.get("kv") or seq]
-    if len(seq) != SEVEN_B_DEPTH or len(kv) != SEVEN_B_DEPTH:
-        raise ValueError(f"layer_lengths needs {SEVEN_B_DEPTH} layers (the 7B depth), got {len(seq)} and {len(kv)}")
+    mlp = [int(round(x)) for x in layer_lengths.get("mlp") or seq]
+    if {len(seq), len(kv), len(mlp)} != {SEVEN_B_DEPTH}:
+        raise ValueError(
+            f"layer_lengths needs {SEVEN_B_DEPTH} layers (the 7B depth), got {len(seq)}, {len(kv)} and {len(mlp)}"
+        )
     visual = cfg.num_images * model.vision_backbone.patches_per_image
     non_visual = float(layer_lengths["seq"][0]) - kept_stage1
     if non_visual < 0:
@@ -145,7 +149,7 @@ def measured_flops_percent_7b(
             f"layer 0 holds {layer_lengths['seq'][0]} tokens, fewer than the {kept_stage1} visual ones kept"
         )
     full = trace_flops(model, [int(round(non_visual + visual))] * SEVEN_B_DEPTH).total
-    flops = trace_flops(model, seq, kv_len_per_layer=kv)
+    flops = trace_flops(model, seq, kv_len_per_layer=kv, mlp_len_per_layer=mlp)
     if method == "team" and instructions:
         hidden, actions = cfg.text.hidden_size, cfg.chunk * cfg.action_dim
         budget, kept = config.get("merge_budget"), int(round(kept_stage1))

@@ -127,6 +127,9 @@ class CompressionStats:
     kv_len_per_layer: list[list[int]] = field(default_factory=list)
     #: [layer][sample] tokens whose keys/values came from an earlier query (KV reuse)
     kv_reused_per_layer: list[list[int]] = field(default_factory=list)
+    #: [layer][sample] tokens each layer's MLP ran on (= seq_len_per_layer unless the method
+    #: changed the sequence between the layer's attention and its MLP; 0 for a skipped layer)
+    mlp_len_per_layer: list[list[int]] = field(default_factory=list)
     #: [sample] bytes the method holds between queries of an episode (frames, caches, maps)
     state_bytes: list[int] = field(default_factory=list)
     #: method-specific per-forward facts, JSON-friendly (e.g. a temporal method's mode)
@@ -140,6 +143,7 @@ class CompressionStats:
             "seq_len_per_layer": self.seq_len_per_layer,
             "kv_len_per_layer": self.kv_len_per_layer,
             "kv_reused_per_layer": self.kv_reused_per_layer,
+            "mlp_len_per_layer": self.mlp_len_per_layer,
             "state_bytes": self.state_bytes,
             "info": dict(self.info),
             "timings_ms": dict(self.timings_ms),
@@ -159,6 +163,9 @@ class Compressor:
     needs_instruction_roles: bool = False
     #: layers the method removes: the loop skips them (identity on the residual stream)
     skip_layers: frozenset[int] = frozenset()
+    #: layers at which the loop calls :meth:`before_mlp`, between the attention residual and
+    #: the MLP (ToMe merges there); disjoint from ``attention_layers``
+    mlp_layers: frozenset[int] = frozenset()
     #: True: at ``attention_layers`` the output still comes from SDPA (bit for bit the plain
     #: path) and the probabilities are computed beside it (one extra QK^T + softmax); False:
     #: the output is ``probs @ V`` from the explicit softmax (the FastV-style eager path)
@@ -188,6 +195,11 @@ class Compressor:
         return state
 
     def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
+        return state
+
+    def before_mlp(self, layer: int, state: SequenceState) -> SequenceState:
+        """At ``mlp_layers``: the state after ``layer``'s attention residual -> the tokens its
+        MLP runs on (it may remove or merge tokens, as ``before_layer`` may)."""
         return state
 
     def after_attention(self, layer: int, probs: Tensor, state: SequenceState) -> None:

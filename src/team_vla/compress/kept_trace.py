@@ -99,6 +99,10 @@ class KeptSetRecorder(Compressor):
     def needs_frames(self) -> bool:  # type: ignore[override]
         return self.inner.needs_frames
 
+    @property
+    def mlp_layers(self) -> frozenset[int]:  # type: ignore[override]
+        return self.inner.mlp_layers
+
     def check_model(self, num_layers: int) -> None:
         self.inner.check_model(num_layers)
 
@@ -128,6 +132,12 @@ class KeptSetRecorder(Compressor):
         out = self.inner.before_layer(layer, state)
         if out.layout is not state.layout:
             self._note(layer, out)
+        return out
+
+    def before_mlp(self, layer: int, state: SequenceState) -> SequenceState:
+        out = self.inner.before_mlp(layer, state)
+        if out.layout is not state.layout:  # a cut inside layer l: what enters layer l + 1
+            self._note(layer + 1, out)
         return out
 
     def after_attention(self, layer: int, probs: Tensor, state: SequenceState) -> None:

@@ -2,8 +2,9 @@
 
 OpenVLA-OFT's Llama backbone and pi0's PaliGemma prefix call a method's hooks in the same
 order: ``begin``, ``before_backbone``, then for each layer ``before_layer``, the layer, and
-``after_attention`` where the method asked for probabilities, then ``end``. Only what one
-layer computes differs between the families (OFT's layer returns hidden states, pi0's also
+``after_attention`` where the method asked for probabilities, then ``end``; at
+``mlp_layers`` each layer calls :func:`before_mlp` between its attention residual and its
+MLP. Only what one layer computes differs between the families (OFT's layer returns hidden states, pi0's also
 hands its keys/values to the action expert); each model passes that as a ``LayerStep``.
 So a method written against one model runs on the other with the same hook order.
 """
@@ -49,12 +50,29 @@ def run_layers(
         with timer:
             state = compressor.before_layer(i, state)
             want = i in compressor.attention_layers
+            if want and i in compressor.mlp_layers:
+                raise ValueError(
+                    f"method {compressor.name!r} asks for layer {i}'s attention probabilities and changes its tokens "
+                    "before the MLP (mlp_layers): the probabilities would not match the state it receives"
+                )
             state, probs, stop = step(i, state, want)
             if want and probs is not None:
                 compressor.after_attention(i, probs, state)
         if stop:
             break
     compressor.end(state)
+    return state
+
+
+def before_mlp(compressor: Compressor, layer: int, state: SequenceState, seq_len: list[int]) -> SequenceState:
+    """The tokens ``layer``'s MLP runs on: ``compressor.before_mlp`` at its ``mlp_layers``, the
+    state as it is elsewhere; records ``mlp_len_per_layer`` (``seq_len``, the layer's input
+    lengths, when nothing changed: no second device sync)."""
+    if layer in compressor.mlp_layers:
+        out = compressor.before_mlp(layer, state)
+        compressor.stats.mlp_len_per_layer.append(out.layout.lengths().tolist() if out is not state else list(seq_len))
+        return out
+    compressor.stats.mlp_len_per_layer.append(list(seq_len))
     return state
 
 

@@ -20,9 +20,9 @@ import numpy as np
 
 from team_vla.eval.protocol import PolicyInput, check_chunk
 
-#: (tokens entering each backbone layer, keys each layer's queries attended to); 0, 0 for a
-#: layer the method skipped
-LayerLengths = tuple[tuple[int, ...], tuple[int, ...]]
+#: (tokens entering each backbone layer, keys each layer's queries attended to, tokens each
+#: layer's MLP ran on); zeros for a layer the method skipped
+LayerLengths = tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]]
 
 #: the backbone depth the paper's presets were tuned for (Llama-2-7B)
 PRESET_DEPTH = 32
@@ -88,15 +88,21 @@ def kept_tokens(stats: Any, row: int = 0) -> tuple[float | None, float | None]:
 
 
 def layer_lengths(stats: Any, row: int = 0) -> LayerLengths | None:
-    """Sample ``row``'s per-layer sequence and key lengths from a ``CompressionStats``
-    (None when the forward recorded none, e.g. a model whose loop does not trace them)."""
+    """Sample ``row``'s per-layer sequence, key and MLP lengths from a ``CompressionStats``
+    (None when the forward recorded none, e.g. a model whose loop does not trace them; keys
+    and MLP default to the sequence lengths where a loop recorded no series of its own)."""
     seq = getattr(stats, "seq_len_per_layer", None) or []
     if not seq or any(len(layer) <= row for layer in seq):
         return None
-    kv = getattr(stats, "kv_len_per_layer", None) or []
     lengths = tuple(int(layer[row]) for layer in seq)
-    keys = tuple(int(layer[row]) for layer in kv) if len(kv) == len(seq) and all(len(k) > row for k in kv) else lengths
-    return lengths, keys
+
+    def series(name: str) -> tuple[int, ...]:
+        values = getattr(stats, name, None) or []
+        if len(values) == len(seq) and all(len(v) > row for v in values):
+            return tuple(int(v[row]) for v in values)
+        return lengths
+
+    return lengths, series("kv_len_per_layer"), series("mlp_len_per_layer")
 
 
 class OFTPolicy:

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from team_vla.eval.store import MergedResults, ResultStore, latency_stats
+from team_vla.eval.store import LAYER_SERIES, MergedResults, ResultStore, latency_stats
 
 
 @dataclass
@@ -127,11 +127,10 @@ def _flops_7b(run: dict[str, Any], finished: list[Any]) -> float | None:
 
 
 def _layer_lengths(rows: list[Any]) -> dict[str, Any] | None:
-    """Per-layer (tokens, keys) means over every query of the run, or None unless every
-    episode stored them (episodes written before schema 3, or through a policy that traces
-    none, have none: a mean over some of the queries would not match the kept counts)."""
-    seq_sum: list[float] | None = None
-    kv_sum: list[float] | None = None
+    """Per-layer (tokens, keys, MLP tokens) means over every query of the run, or None unless
+    every episode stored them (episodes written before schema 3, or through a policy that
+    traces none, have none: a mean over some of the queries would not match the kept counts)."""
+    sums: dict[str, list[float]] | None = None
     queries = 0
     for r in rows:
         raw = _column(r, "layer_lengths_json")
@@ -141,17 +140,16 @@ def _layer_lengths(rows: list[Any]) -> dict[str, Any] | None:
             return None
         entry = json.loads(raw)
         n = int(entry["queries"])
-        if seq_sum is None:
-            seq_sum, kv_sum = [0.0] * len(entry["seq"]), [0.0] * len(entry["kv"])
-        assert kv_sum is not None
-        if len(entry["seq"]) != len(seq_sum) or len(entry["kv"]) != len(kv_sum):
+        if sums is None:
+            sums = {name: [0.0] * len(entry["seq"]) for name in LAYER_SERIES}
+        if any(len(entry.get(name) or ()) != len(sums[name]) for name in LAYER_SERIES):
             return None  # episodes of different depths under one run key: nothing to average
-        seq_sum = [a + n * float(b) for a, b in zip(seq_sum, entry["seq"])]
-        kv_sum = [a + n * float(b) for a, b in zip(kv_sum, entry["kv"])]
+        for name in LAYER_SERIES:
+            sums[name] = [a + n * float(b) for a, b in zip(sums[name], entry[name])]
         queries += n
-    if seq_sum is None or kv_sum is None or queries == 0:
+    if sums is None or queries == 0:
         return None
-    return {"queries": queries, "seq": [x / queries for x in seq_sum], "kv": [x / queries for x in kv_sum]}
+    return {"queries": queries, **{name: [x / queries for x in sums[name]] for name in LAYER_SERIES}}
 
 
 def _agg_dict(agg: Aggregate) -> dict[str, Any]:

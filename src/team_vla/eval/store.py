@@ -87,7 +87,7 @@ CREATE TABLE IF NOT EXISTS episodes (
     finished_at TEXT,
     error_type TEXT,
     error_message TEXT,
-    layer_lengths_json TEXT,  -- per-layer means of the queries' (tokens, keys): report's FLOPs
+    layer_lengths_json TEXT,  -- per-layer means of the queries' (tokens, keys, MLP tokens): report's FLOPs
     PRIMARY KEY (run_key, task_id, trial)
 );
 """
@@ -97,18 +97,25 @@ def now_utc() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
 
 
-def mean_layer_lengths_json(per_query: Sequence[tuple[Sequence[int], Sequence[int]]] | None) -> str | None:
-    """``{"queries": n, "seq": [...], "kv": [...]}``: the per-layer means of an episode's
-    queries' (sequence lengths, key lengths), or None without any."""
+#: the per-layer series a query's ``layer_lengths`` holds, in order
+LAYER_SERIES = ("seq", "kv", "mlp")
+
+
+def mean_layer_lengths_json(per_query: Sequence[Sequence[Sequence[int]]] | None) -> str | None:
+    """``{"queries": n, "seq": [...], "kv": [...], "mlp": [...]}``: the per-layer means of an
+    episode's queries' (sequence, key, MLP lengths), or None without any."""
     if not per_query:
         return None
-    depths = {len(seq) for seq, _ in per_query} | {len(kv) for _, kv in per_query}
+    if any(len(q) != len(LAYER_SERIES) for q in per_query):
+        raise ValueError(f"each query's layer_lengths must hold {len(LAYER_SERIES)} series {LAYER_SERIES}")
+    depths = {len(series) for q in per_query for series in q}
     if len(depths) != 1:
         raise ValueError(f"layer_lengths of one episode must all have the same depth, got depths {sorted(depths)}")
-    seq = np.mean(np.array([s for s, _ in per_query], dtype=np.float64), axis=0)
-    kv = np.mean(np.array([k for _, k in per_query], dtype=np.float64), axis=0)
-    return json.dumps({"queries": len(per_query), "seq": [round(float(x), 3) for x in seq],
-                       "kv": [round(float(x), 3) for x in kv]})
+    out: dict[str, Any] = {"queries": len(per_query)}
+    for i, name in enumerate(LAYER_SERIES):
+        mean = np.mean(np.array([q[i] for q in per_query], dtype=np.float64), axis=0)
+        out[name] = [round(float(x), 3) for x in mean]
+    return json.dumps(out)
 
 
 def latency_stats(values: Iterable[float]) -> dict[str, float | int | None]:
@@ -354,15 +361,15 @@ class ResultStore:
         wall_s: float | None = None,
         video_path: str | None = None,
         error: BaseException | None = None,
-        layer_lengths: Sequence[tuple[Sequence[int], Sequence[int]]] | None = None,
+        layer_lengths: Sequence[Sequence[Sequence[int]]] | None = None,
     ) -> bool:
         """Store an episode's outcome; False if another process already finished it.
 
         ``error``: the exception the episode raised; it is stored (type and message) and the
         episode counts as a failure whatever ``success`` says. An error that stands for
         another process's exception names the original type in its ``error_type`` attribute.
-        ``layer_lengths``: each query's (tokens entering each backbone layer, keys attended),
-        stored as their per-layer means (what ``team-vla report`` prices FLOPs from).
+        ``layer_lengths``: each query's (tokens entering each backbone layer, keys attended,
+        tokens each MLP ran on), stored as their per-layer means (what ``team-vla report`` prices FLOPs from).
         """
         lat = latency_stats(latencies_ms)
         error_type = None if error is None else str(getattr(error, "error_type", None) or type(error).__name__)

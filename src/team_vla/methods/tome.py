@@ -12,11 +12,11 @@ Inside the OFT backbone (peers-single-frame.md 4(f)): only visual tokens merge (
 views jointly, alternating in sequence order); the metric is the *pre-RoPE* key (the
 post-RoPE keys the model hands over are rotated back), so position does not mix in; a
 merged token keeps its destination's position id and the survivors stay in position order,
-so the read-out is untouched; ``r`` is capped at half the visual tokens left. The interface
-has no hook between a layer's attention and its MLP, so the merge computed from layer
-``l``'s keys is applied to that layer's *output* (before layer ``l + 1``) rather than
-before layer ``l``'s MLP; layers ``0..L-2`` each merge ``r`` tokens. With a constant ``r``
-every sample of a batch keeps the same count, and padding never enters the metric.
+so the read-out is untouched; ``r`` is capped at half the visual tokens left. As in the
+code, each layer merges between its attention residual and its MLP (the ``before_mlp``
+hook), from that layer's keys, so every layer's MLP (the last one's too) runs on ``r``
+fewer tokens. With a constant ``r`` every sample of a batch keeps the same count, and
+padding never enters the metric.
 """
 
 from __future__ import annotations
@@ -107,10 +107,12 @@ class ToMeCompressor(Compressor):
         self.options = options
         self._metric: Tensor | None = None
         self._sizes: Tensor | None = None  # (B, S) float32, aligned with the current state
-        self.kv_layers = frozenset()
+        self.kv_layers = self.mlp_layers = frozenset()
 
     def check_model(self, num_layers: int) -> None:
-        self.kv_layers = frozenset(range(num_layers - 1)) if self.options.r > 0 else frozenset()
+        layers = frozenset(range(num_layers)) if self.options.r > 0 else frozenset()
+        self.kv_layers = layers  # the metric: each layer's own keys
+        self.mlp_layers = layers  # the merge: after that layer's attention, before its MLP
 
     def begin(self, state: SequenceState) -> None:
         super().begin(state)
@@ -121,7 +123,7 @@ class ToMeCompressor(Compressor):
             self._metric = unrotate_keys(key, state.position_ids, self.options.rope_theta).mean(dim=1)
         return key, value
 
-    def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
+    def before_mlp(self, layer: int, state: SequenceState) -> SequenceState:
         if self._metric is None:
             return state
         with Timer(self.stats, "method.merge", state.hidden.device):
@@ -156,5 +158,5 @@ class ToMeCompressor(Compressor):
 
 register_method(
     "tome", ToMeOptions, ToMeCompressor,
-    "merge the r most similar visual token pairs (bipartite matching on keys) after every layer",
+    "merge the r most similar visual token pairs (bipartite matching on keys) in every layer, before its MLP",
 )

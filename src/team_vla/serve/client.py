@@ -149,10 +149,11 @@ class RemotePolicy:
 
 
 def _layer_lengths(value: Any) -> Any:
-    """The server's ``[[seq...], [kv...]]`` as the tuples a ``QueryResult`` holds (None if absent)."""
-    if not value or len(value) != 2:
+    """The server's ``[[seq...], [kv...], [mlp...]]`` as the tuples a ``QueryResult`` holds
+    (None if absent or of another shape, e.g. from an older server)."""
+    if not value or len(value) != 3:
         return None
-    return tuple(int(x) for x in value[0]), tuple(int(x) for x in value[1])
+    return tuple(tuple(int(x) for x in series) for series in value)
 
 
 def suite_key(keys: Sequence[str], suite: str) -> str:

@@ -49,7 +49,7 @@ class Answer:
     kept_stage1: float | None = None
     kept_stage2: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
-    layer_lengths: LayerLengths | None = None  # this row's (tokens per layer, keys per layer)
+    layer_lengths: LayerLengths | None = None  # this row's per-layer (tokens, keys, MLP tokens)
 
 
 class ModelError(RuntimeError):

@@ -45,7 +45,8 @@ def split_rows(state: SequenceState) -> list[SequenceState]:
             k: (v[i : i + 1] if isinstance(v, Tensor) and v.dim() > 0 and v.shape[0] == b else v)
             for k, v in state.extras.items()
         }
-        rows.append(SequenceState(state.hidden[i : i + 1, :n], state.position_ids[i : i + 1, :n], layout, extras))
+        bias = None if state.attention_bias is None else state.attention_bias[i : i + 1, :n]
+        rows.append(SequenceState(state.hidden[i : i + 1, :n], state.position_ids[i : i + 1, :n], layout, extras, bias))
     return rows
 
 
@@ -71,7 +72,14 @@ def join_rows(rows: Sequence[SequenceState], like: SequenceState) -> SequenceSta
     )
     hidden = torch.cat([_pad(r.hidden, width, 0.0) for r in rows])
     position_ids = torch.cat([_pad(r.position_ids, width, 0) for r in rows])
-    return SequenceState(hidden, position_ids, layout, like.extras)
+    bias = None
+    if any(r.attention_bias is not None for r in rows):  # a row without one adds 0 to its logits
+        bias = torch.cat([
+            _pad(r.attention_bias if r.attention_bias is not None else torch.zeros_like(r.position_ids, dtype=torch.float32),
+                 width, 0.0)
+            for r in rows
+        ])
+    return SequenceState(hidden, position_ids, layout, like.extras, bias)
 
 
 class RowwiseCompressor(Compressor):
@@ -89,6 +97,7 @@ class RowwiseCompressor(Compressor):
         self.kv_layers = frozenset().union(*(c.kv_layers for c in self.rows))
         self.probs_beside_sdpa = any(c.probs_beside_sdpa for c in self.rows)
         self.needs_frames = any(c.needs_frames for c in self.rows)
+        self.mlp_layers = frozenset().union(*(c.mlp_layers for c in self.rows))
 
     def check_model(self, num_layers: int) -> None:
         for c in self.rows:
@@ -114,6 +123,7 @@ class RowwiseCompressor(Compressor):
         # a method may choose its layers per forward (FastV, VLA-Cache): take them after begin
         self.attention_layers = frozenset().union(*(c.attention_layers for c in self.rows))
         self.kv_layers = frozenset().union(*(c.kv_layers for c in self.rows))
+        self.mlp_layers = frozenset().union(*(c.mlp_layers for c in self.rows))
         self._key_widths: dict[int, list[int]] = {}
 
     def observe_actions(self, actions: object) -> None:
@@ -128,6 +138,9 @@ class RowwiseCompressor(Compressor):
 
     def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
         return self._map(state, lambda c, r: c.before_layer(layer, r))
+
+    def before_mlp(self, layer: int, state: SequenceState) -> SequenceState:
+        return self._map(state, lambda c, r: c.before_mlp(layer, r) if layer in c.mlp_layers else r)
 
     def after_attention(self, layer: int, probs: Tensor, state: SequenceState) -> None:
         widths = getattr(self, "_key_widths", {}).get(layer)
@@ -176,6 +189,7 @@ class RowwiseCompressor(Compressor):
             visual_in=self.stats.visual_in,
             seq_len_per_layer=self.stats.seq_len_per_layer,
             kv_len_per_layer=self.stats.kv_len_per_layer,
+            mlp_len_per_layer=self.stats.mlp_len_per_layer,
         )
         merged.timings_ms = dict(self.stats.timings_ms)
         reused = [c.stats.kv_reused_per_layer for c in self.rows]

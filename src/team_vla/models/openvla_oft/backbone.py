@@ -33,7 +33,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState
-from team_vla.compress.loop import WhenReplaced, run_layers
+from team_vla.compress.loop import WhenReplaced, before_mlp, run_layers
 from team_vla.models.openvla_oft.config import LlamaTextConfig
 
 __all__ = [
@@ -214,10 +214,26 @@ class LlamaDecoderLayer(nn.Module):
         kv_hook: KVHook | None = None,
         probs_beside: bool = False,
     ) -> tuple[Tensor, Tensor | None]:
+        x, probs = self.attention_residual(x, cos, sin, masks, want_probs, kv_hook, probs_beside)
+        return self.mlp_residual(x), probs
+
+    def attention_residual(
+        self,
+        x: Tensor,
+        cos: Tensor,
+        sin: Tensor,
+        masks: tuple[Tensor | None, Tensor | None],
+        want_probs: bool = False,
+        kv_hook: KVHook | None = None,
+        probs_beside: bool = False,
+    ) -> tuple[Tensor, Tensor | None]:
+        """The first half of the block: ``x + attention(norm(x))`` (and the probabilities)."""
         h, probs = self.self_attn(self.input_layernorm(x), cos, sin, masks, want_probs, kv_hook, probs_beside)
-        x = x + h
-        x = x + self.mlp(self.post_attention_layernorm(x))
-        return x, probs
+        return x + h, probs
+
+    def mlp_residual(self, x: Tensor) -> Tensor:
+        """The second half: ``x + mlp(norm(x))`` (token-wise, so any subset of tokens may enter)."""
+        return x + self.mlp(self.post_attention_layernorm(x))
 
 
 class LlamaBackbone(nn.Module):
@@ -245,21 +261,25 @@ class LlamaBackbone(nn.Module):
         masks = WhenReplaced(lambda layout, bias: key_padding_masks(layout.valid, dtype, bias))
 
         def step(i: int, state: SequenceState, want: bool) -> tuple[SequenceState, Tensor | None, bool]:
+            stats = compressor.stats
             if i in compressor.skip_layers:  # a removed layer: identity, no compute
-                compressor.stats.seq_len_per_layer.append([0] * state.layout.batch_size)
-                compressor.stats.kv_len_per_layer.append([0] * state.layout.batch_size)
+                for lengths in (stats.seq_len_per_layer, stats.kv_len_per_layer, stats.mlp_len_per_layer):
+                    lengths.append([0] * state.layout.batch_size)
                 return state, None, False
-            compressor.stats.seq_len_per_layer.append(state.layout.lengths().tolist())
+            seq = state.layout.lengths().tolist()
+            stats.seq_len_per_layer.append(seq)
             cos, sin = rope(state.position_ids)
             keys_seen: list[list[int]] = []
             hook = _kv_hook(compressor, i, state, keys_seen) if i in compressor.kv_layers else None
             if hook is not None and state.attention_bias is not None:
                 hook = _no_bias_with_extended_keys(hook)
-            hidden, probs = self.layers[i](state.hidden, cos, sin, masks(state.layout, state.attention_bias),
-                                           want_probs=want, kv_hook=hook, probs_beside=compressor.probs_beside_sdpa)
-            stats = compressor.stats
-            stats.kv_len_per_layer.append(keys_seen[0] if keys_seen else stats.seq_len_per_layer[-1])
-            return replace(state, hidden=hidden), probs, False
+            layer = self.layers[i]
+            hidden, probs = layer.attention_residual(state.hidden, cos, sin, masks(state.layout, state.attention_bias),
+                                                     want_probs=want, kv_hook=hook,
+                                                     probs_beside=compressor.probs_beside_sdpa)
+            stats.kv_len_per_layer.append(keys_seen[0] if keys_seen else seq)
+            state = before_mlp(compressor, i, replace(state, hidden=hidden), seq)
+            return replace(state, hidden=layer.mlp_residual(state.hidden)), probs, False
 
         state = run_layers(state, compressor, len(self.layers), step, layer_stats, "backbone")
         return replace(state, hidden=self.norm(state.hidden))

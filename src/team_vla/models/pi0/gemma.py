@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState
-from team_vla.compress.loop import WhenReplaced, run_layers
+from team_vla.compress.loop import WhenReplaced, before_mlp, run_layers
 from team_vla.models.pi0.config import GemmaConfig
 
 __all__ = [
@@ -221,6 +221,8 @@ class PrefixGemma(nn.Module):
             lengths = state.layout.lengths().tolist()
             compressor.stats.seq_len_per_layer.append(lengths)
             compressor.stats.kv_len_per_layer.append(list(lengths))  # the prefix never extends its key set
+            if i in compressor.skip_layers or (i == last and not (need_hidden or want)):
+                compressor.stats.mlp_len_per_layer.append([0] * state.layout.batch_size)  # no MLP runs
             cos, sin = rope(state.position_ids)
             bias = state.attention_bias
             x = state.hidden
@@ -234,7 +236,9 @@ class PrefixGemma(nn.Module):
             if i == last and not (need_hidden or want):
                 return state, None, True
             out, probs = attend(layer.self_attn.queries(h, cos, sin), k, v, masks(state.layout, bias), want)
-            x = _residual(x, layer.self_attn.output(out), None)
+            state = before_mlp(compressor, i, replace(state, hidden=_residual(x, layer.self_attn.output(out), None)),
+                               lengths)
+            x = state.hidden
             h, _ = layer.post_attention_layernorm(x)
             x = _residual(x, layer.mlp(h), None)
             return replace(state, hidden=x), probs, False
