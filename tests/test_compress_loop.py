@@ -4,6 +4,7 @@ backbone and pi0's prefix for one recording method."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from team_vla.compress import Compressor, Role, SequenceState, TokenLayout
@@ -121,3 +122,14 @@ def test_a_merge_before_the_mlp_runs_per_row_in_a_rowwise_batch() -> None:
         assert [m[0] for m in model.last_stats.mlp_len_per_layer] == [m[b] for m in mlp]
         assert [s[b] - m[b] for s, m in zip(seq, mlp)] == [30, 30, 30]
     team_vla.compress(model, None)
+
+
+def test_a_layer_in_both_attention_layers_and_mlp_layers_is_refused() -> None:
+    c = Logger()
+    c.mlp_layers = frozenset({2})
+
+    def step(i: int, state: SequenceState, want: bool):
+        return state, None, False
+
+    with pytest.raises(ValueError, match="layer 2's attention probabilities and changes its tokens before the MLP"):
+        run_layers(_state(), c, 4, step)
