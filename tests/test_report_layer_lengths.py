@@ -24,13 +24,15 @@ INSTRUCTION = "put the bowl on the plate"
 
 
 def _store_run(db: Path, method: str, config: dict, model_id: str, kept: tuple[float, float],
-               lengths: list[tuple[list[int], list[int], list[int]]] | None, trial: int = 0) -> None:
+               lengths: list[tuple[list[int], list[int], list[int]]] | None, trial: int = 0,
+               visual_in: float | None = 512.0) -> None:
     with ResultStore(db) as store:
         run = RunSpec("libero_10", method, config, model_id, 8, 7)
         store.ensure_run(run, "test")
         store.mark_started(run, task_id=0, task_name="t", instruction=INSTRUCTION, trial=trial, seed=1, version="test")
         store.mark_finished(run.key, task_id=0, trial=trial, success=False, steps=8, latencies_ms=[5.0] * 2,
-                            kept_stage1=[kept[0]] * 2, kept_stage2=[kept[1]] * 2, layer_lengths=lengths)
+                            kept_stage1=[kept[0]] * 2, kept_stage2=[kept[1]] * 2, layer_lengths=lengths,
+                            visual_in=None if visual_in is None else [visual_in] * 2)
 
 
 def _only_run(db: Path) -> dict:
@@ -41,7 +43,9 @@ def _only_run(db: Path) -> dict:
 
 def test_an_episode_stores_the_per_layer_means_of_its_queries() -> None:
     got = json.loads(mean_layer_lengths_json([((10, 8), (10, 8), (9, 8)), ((12, 6), (12, 10), (11, 5))]))
-    assert got == {"queries": 2, "seq": [11.0, 7.0], "kv": [11.0, 9.0], "mlp": [10.0, 6.5]}
+    assert got == {"queries": 2, "seq": [11.0, 7.0], "kv": [11.0, 9.0], "mlp": [10.0, 6.5], "visual_in": None}
+    with_visual = json.loads(mean_layer_lengths_json([((10,), (10,), (10,))] * 2, visual_in=[512.0, 256.0]))
+    assert with_visual["visual_in"] == 384.0
     assert mean_layer_lengths_json([]) is None
     with pytest.raises(ValueError, match="same depth"):
         mean_layer_lengths_json([((10, 8), (10, 8), (10, 8)), ((12,), (12,), (12,))])
@@ -57,7 +61,8 @@ def test_measured_lengths_at_the_7b_depth_reproduce_the_rebuilt_team_schedule(tm
     config = {"merge_layer": 16, "merge_budget": 80}
     _store_run(tmp_path / "r.sqlite", "team", config, "ckpt@0123456789ab", (196.0, 80.0), [(seq, seq, seq)] * 2)
     run = _only_run(tmp_path / "r.sqlite")
-    assert run["layer_lengths"] == {"queries": 2, **{k: [float(x) for x in seq] for k in ("seq", "kv", "mlp")}}
+    assert run["layer_lengths"] == {"queries": 2, **{k: [float(x) for x in seq] for k in ("seq", "kv", "mlp")},
+                                    "visual_in": 512.0}
     rebuilt = flops_percent_7b("team", config, 196.0, 80.0, 32, [INSTRUCTION])
     assert run["flops_percent_7b"] == pytest.approx(rebuilt, rel=1e-12) and 35 < rebuilt < 50
 
@@ -97,6 +102,10 @@ def test_shallow_runs_and_runs_with_unmeasured_episodes_keep_the_rebuilt_schedul
     _store_run(db, "tome", {"r": 13}, "ckpt@0123456789ab", (512.0, 512.0), None, trial=1)  # e.g. before schema 3
     run = _only_run(db)
     assert run["layer_lengths"] is None and run["flops_percent_7b"] is None
+    # a model with another camera layout (one view: 256 visual tokens) is not priced as the 2-view 7B
+    one_view = tmp_path / "one_view.sqlite"
+    _store_run(one_view, "none", {}, "ckpt@0123456789ab", (256.0, 256.0), [([344] * 32,) * 3] * 2, visual_in=256.0)
+    assert _only_run(one_view)["flops_percent_7b"] is None
     assert run_flops_percent("none", {}, "ckpt@0123456789ab", 512.0, 512.0, [INSTRUCTION], None) == pytest.approx(100.0)
 
 
@@ -112,7 +121,7 @@ def test_a_rollout_at_the_7b_depth_stores_what_each_layer_ran_and_the_report_pri
                  progress=False, env_factory=lambda _: StillEnv(), tasks=[task], simulator=SIM)
         (row,) = store.episodes(status="finished")
     stored = json.loads(row["layer_lengths_json"])
-    assert stored["queries"] == row["num_queries"] == 2
+    assert stored["queries"] == row["num_queries"] == 2 and stored["visual_in"] == 512.0
     last = policy.model.last_stats
     assert len(stored["seq"]) == 32 and stored["seq"][0] == last.seq_len_per_layer[0][0]
     drops = [i for i in range(1, 32) if stored["seq"][i] < stored["seq"][i - 1]]

@@ -88,6 +88,7 @@ def test_official_payload_in_both_encodings_returns_predict_action(server: Serve
     assert client.last_stats["layer_lengths"] == [[r[0] for r in ref_stats.seq_len_per_layer],
                                                    [r[0] for r in ref_stats.kv_len_per_layer],
                                                    [r[0] for r in ref_stats.mlp_len_per_layer]]
+    assert client.last_stats["visual_in"] == ref_stats.visual_in[0] == 512
     info = client.info()
     assert (info["method"], info["model_id"], info["num_images"], info["chunk"]) == ("team", "random:tiny:seed=0", 2, 8)
     assert KEY in info["unnorm_keys"] and info["auth"] is False

@@ -159,6 +159,12 @@ def measured_flops_percent_7b(
     return 100.0 * flops.total / full
 
 
+def seven_b_visual_tokens() -> int:
+    """Visual tokens the 7B LIBERO model produces: 2 views x 256 patches."""
+    model = seven_b_model()
+    return model.config.num_images * model.vision_backbone.patches_per_image
+
+
 def run_depth_of(model_id: str) -> int | None:
     """Backbone depth of a stored run's OpenVLA-OFT model, or None if it is not one.
 
@@ -190,11 +196,16 @@ def run_flops_percent(method: str, config: dict[str, Any], model_id: str, kept_s
     """FLOPs % at the 7B shape of a stored run (``team-vla report``); None where it does not apply.
 
     ``layer_lengths``: the run's measured per-layer lengths; used as they are when the run
-    had the 7B depth, else the schedule is rebuilt from the two kept counts.
+    had the 7B depth, else the schedule is rebuilt from the two kept counts. A run whose
+    model produced another number of visual tokens than the 7B's 512 (another camera
+    layout) gets None: the 2-view 7B would price it wrongly.
     """
     depth = run_depth_of(model_id)
     if depth is None:
         return None
+    visual_in = (layer_lengths or {}).get("visual_in")
+    if visual_in is not None and abs(float(visual_in) - seven_b_visual_tokens()) > 1e-6:
+        return None  # another image layout (e.g. one camera): the 2-view 7B does not price it
     if kept_stage1 is not None and uses_measured_lengths(model_id, layer_lengths):
         assert layer_lengths is not None
         return measured_flops_percent_7b(method, config, kept_stage1, layer_lengths, instructions)

@@ -510,7 +510,7 @@ def run_eval_ray(
                     run.key, task_id=e.task_id, trial=e.trial, success=result.success, steps=result.steps,
                     latencies_ms=result.latencies_ms, kept_stage1=result.kept_stage1, kept_stage2=result.kept_stage2,
                     timings_ms=result.timings_ms, wall_s=result.wall_s, error=error,
-                    layer_lengths=result.layer_lengths,
+                    layer_lengths=result.layer_lengths, visual_in=result.visual_in,
                 ):
                     ran += 1
                     finished_count += 1

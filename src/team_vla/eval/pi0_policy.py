@@ -29,6 +29,7 @@ from team_vla.eval.policy import (
     kept_tokens,
     layer_lengths,
     method_options,
+    visual_tokens_in,
 )
 from team_vla.eval.protocol import ACTION_DIM, PolicyInput, check_chunk
 
@@ -68,7 +69,8 @@ class Pi0Policy:
         stats = getattr(self.model, "last_stats", None)
         s1, s2 = kept_tokens(stats)
         timings = dict(getattr(stats, "timings_ms", {}) or {})
-        return QueryResult(check_chunk(actions[: self.replan_steps]), latency, s1, s2, timings, layer_lengths(stats))
+        return QueryResult(check_chunk(actions[: self.replan_steps]), latency, s1, s2, timings, layer_lengths(stats),
+                           visual_tokens_in(stats))
 
 
 def build_pi0_policy(

@@ -41,6 +41,7 @@ class QueryResult:
     #: (tokens entering each backbone layer, keys each layer attended to), this query's row;
     #: what ``team-vla report`` prices any method's FLOPs from (see :func:`layer_lengths`)
     layer_lengths: LayerLengths | None = None
+    visual_in: float | None = None  # visual tokens the model produced (all views), before any method
 
 
 class Policy(Protocol):
@@ -85,6 +86,12 @@ def kept_tokens(stats: Any, row: int = 0) -> tuple[float | None, float | None]:
         s1 = float(visual_in[row])
     s2 = float(after2[row]) if len(after2) > row else s1
     return s1, s2
+
+
+def visual_tokens_in(stats: Any, row: int = 0) -> float | None:
+    """Visual tokens the model produced for sample ``row`` (all views), before any method."""
+    visual_in = getattr(stats, "visual_in", None) or []
+    return float(visual_in[row]) if len(visual_in) > row else None
 
 
 def layer_lengths(stats: Any, row: int = 0) -> LayerLengths | None:
@@ -132,7 +139,7 @@ class OFTPolicy:
         observe = getattr(getattr(self.model, "compressor", None), "observe_actions", None)
         if observe is not None:  # methods that follow the robot's motion (SpecPrune-VLA's velocity switch)
             observe(chunk)
-        return QueryResult(chunk, latency, s1, s2, timings, layer_lengths(stats))
+        return QueryResult(chunk, latency, s1, s2, timings, layer_lengths(stats), visual_tokens_in(stats))
 
 
 # ---------------------------------------------------------------------- construction

@@ -132,6 +132,7 @@ def _layer_lengths(rows: list[Any]) -> dict[str, Any] | None:
     traces none, have none: a mean over some of the queries would not match the kept counts)."""
     sums: dict[str, list[float]] | None = None
     queries = 0
+    visual_sum: float | None = 0.0  # None once an episode did not report it
     for r in rows:
         raw = _column(r, "layer_lengths_json")
         if not raw:
@@ -146,10 +147,13 @@ def _layer_lengths(rows: list[Any]) -> dict[str, Any] | None:
             return None  # episodes of different depths under one run key: nothing to average
         for name in LAYER_SERIES:
             sums[name] = [a + n * float(b) for a, b in zip(sums[name], entry[name])]
+        visual = entry.get("visual_in")
+        visual_sum = None if visual is None or visual_sum is None else visual_sum + n * float(visual)
         queries += n
     if sums is None or queries == 0:
         return None
-    return {"queries": queries, **{name: [x / queries for x in sums[name]] for name in LAYER_SERIES}}
+    return {"queries": queries, **{name: [x / queries for x in sums[name]] for name in LAYER_SERIES},
+            "visual_in": None if visual_sum is None else visual_sum / queries}
 
 
 def _agg_dict(agg: Aggregate) -> dict[str, Any]:

@@ -39,6 +39,7 @@ class EpisodeResult:
     kept_stage2: list[float] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)  # summed over queries
     layer_lengths: list[LayerLengths] = field(default_factory=list)  # one per query (when reported)
+    visual_in: list[float] = field(default_factory=list)  # one per query (when reported)
     wall_s: float = 0.0
 
     @property
@@ -165,6 +166,8 @@ def _rollout(
                 result.kept_stage2.append(q.kept_stage2)
             if q.layer_lengths is not None:
                 result.layer_lengths.append(q.layer_lengths)
+            if getattr(q, "visual_in", None) is not None:
+                result.visual_in.append(q.visual_in)
             for k, v in q.timings_ms.items():
                 result.timings_ms[k] = result.timings_ms.get(k, 0.0) + float(v)
         action = transform(queue.popleft())

@@ -101,9 +101,12 @@ def now_utc() -> str:
 LAYER_SERIES = ("seq", "kv", "mlp")
 
 
-def mean_layer_lengths_json(per_query: Sequence[Sequence[Sequence[int]]] | None) -> str | None:
-    """``{"queries": n, "seq": [...], "kv": [...], "mlp": [...]}``: the per-layer means of an
-    episode's queries' (sequence, key, MLP lengths), or None without any."""
+def mean_layer_lengths_json(
+    per_query: Sequence[Sequence[Sequence[int]]] | None, visual_in: Sequence[float] | None = None
+) -> str | None:
+    """``{"queries": n, "seq": [...], "kv": [...], "mlp": [...], "visual_in": v}``: the per-layer
+    means of an episode's queries' (sequence, key, MLP lengths) and the mean visual tokens the
+    model produced before any method (None if not reported), or None without any lengths."""
     if not per_query:
         return None
     if any(len(q) != len(LAYER_SERIES) for q in per_query):
@@ -115,6 +118,7 @@ def mean_layer_lengths_json(per_query: Sequence[Sequence[Sequence[int]]] | None)
     for i, name in enumerate(LAYER_SERIES):
         mean = np.mean(np.array([q[i] for q in per_query], dtype=np.float64), axis=0)
         out[name] = [round(float(x), 3) for x in mean]
+    out["visual_in"] = round(float(np.mean(visual_in)), 3) if visual_in else None
     return json.dumps(out)
 
 
@@ -362,6 +366,7 @@ class ResultStore:
         video_path: str | None = None,
         error: BaseException | None = None,
         layer_lengths: Sequence[Sequence[Sequence[int]]] | None = None,
+        visual_in: Sequence[float] | None = None,
     ) -> bool:
         """Store an episode's outcome; False if another process already finished it.
 
@@ -369,7 +374,8 @@ class ResultStore:
         episode counts as a failure whatever ``success`` says. An error that stands for
         another process's exception names the original type in its ``error_type`` attribute.
         ``layer_lengths``: each query's (tokens entering each backbone layer, keys attended,
-        tokens each MLP ran on), stored as their per-layer means (what ``team-vla report`` prices FLOPs from).
+        tokens each MLP ran on), stored as their per-layer means, with the mean of ``visual_in``
+        (each query's visual tokens before any method) (what ``team-vla report`` prices FLOPs from).
         """
         lat = latency_stats(latencies_ms)
         error_type = None if error is None else str(getattr(error, "error_type", None) or type(error).__name__)
@@ -398,7 +404,7 @@ class ResultStore:
                     now_utc(),
                     error_type,
                     error_message,
-                    mean_layer_lengths_json(layer_lengths),
+                    mean_layer_lengths_json(layer_lengths, visual_in),
                     run_key,
                     task_id,
                     trial,

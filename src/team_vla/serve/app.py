@@ -71,6 +71,7 @@ def stats_header(answer: Answer) -> str:
             "forward_ms": round(answer.forward_ms, 3),
             "timings_ms": {k: round(v, 3) for k, v in answer.timings_ms.items()},
             "layer_lengths": answer.layer_lengths,
+            "visual_in": answer.visual_in,
         },
         separators=(",", ":"),
     )

@@ -145,7 +145,7 @@ class RemotePolicy:
         stats = self.client.last_stats
         timings = {k: float(v) for k, v in (stats.get("timings_ms") or {}).items()}
         return QueryResult(check_chunk(chunk), latency, stats.get("kept_stage1"), stats.get("kept_stage2"), timings,
-                           _layer_lengths(stats.get("layer_lengths")))
+                           _layer_lengths(stats.get("layer_lengths")), stats.get("visual_in"))
 
 
 def _layer_lengths(value: Any) -> Any:

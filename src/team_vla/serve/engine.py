@@ -30,7 +30,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from team_vla.compress.base import Compressor
-from team_vla.eval.policy import LayerLengths, kept_tokens, layer_lengths
+from team_vla.eval.policy import LayerLengths, kept_tokens, layer_lengths, visual_tokens_in
 from team_vla.serve.rows import RowwiseCompressor, is_stateless
 from team_vla.serve.wire import ActRequest, RequestError
 
@@ -50,6 +50,7 @@ class Answer:
     kept_stage2: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
     layer_lengths: LayerLengths | None = None  # this row's per-layer (tokens, keys, MLP tokens)
+    visual_in: float | None = None  # this row's visual tokens before any method
 
 
 class ModelError(RuntimeError):
@@ -145,7 +146,7 @@ class Engine:
             s1, s2 = kept_tokens(stats, row)
             timings = dict(getattr(self.model.last_stats, "timings_ms", {}) or {})
             answers.append(Answer(np.asarray(actions[i], dtype=np.float64), len(requests), forward_ms, s1, s2, timings,
-                                  layer_lengths(stats, row)))
+                                  layer_lengths(stats, row), visual_tokens_in(stats, row)))
         return answers
 
 
