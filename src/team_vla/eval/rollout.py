@@ -166,7 +166,7 @@ def _rollout(
                 result.kept_stage2.append(q.kept_stage2)
             if q.layer_lengths is not None:
                 result.layer_lengths.append(q.layer_lengths)
-            if getattr(q, "visual_in", None) is not None:
+            if q.visual_in is not None:
                 result.visual_in.append(q.visual_in)
             for k, v in q.timings_ms.items():
                 result.timings_ms[k] = result.timings_ms.get(k, 0.0) + float(v)
