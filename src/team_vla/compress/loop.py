@@ -4,9 +4,10 @@ OpenVLA-OFT's Llama backbone and pi0's PaliGemma prefix call a method's hooks in
 order: ``begin``, ``before_backbone``, then for each layer ``before_layer``, the layer, and
 ``after_attention`` where the method asked for probabilities, then ``end``; at
 ``mlp_layers`` each layer calls :func:`before_mlp` between its attention residual and its
-MLP. Only what one layer computes differs between the families (OFT's layer returns hidden states, pi0's also
-hands its keys/values to the action expert); each model passes that as a ``LayerStep``.
-So a method written against one model runs on the other with the same hook order.
+MLP. Only what one layer computes differs between the families (OFT's layer returns
+hidden states, pi0's also hands its keys/values to the action expert); each model passes
+that as a ``LayerStep``. So a method written against one model runs on the other with the
+same hook order.
 """
 
 from __future__ import annotations
@@ -70,7 +71,8 @@ def before_mlp(compressor: Compressor, layer: int, state: SequenceState, seq_len
     lengths, when nothing changed: no second device sync)."""
     if layer in compressor.mlp_layers:
         out = compressor.before_mlp(layer, state)
-        compressor.stats.mlp_len_per_layer.append(out.layout.lengths().tolist() if out is not state else list(seq_len))
+        lengths = out.layout.lengths().tolist() if out is not state else list(seq_len)
+        compressor.stats.mlp_len_per_layer.append(lengths)
         return out
     compressor.stats.mlp_len_per_layer.append(list(seq_len))
     return state
