@@ -400,7 +400,7 @@ def run_eval_ray(
     :class:`~team_vla.eval.runner.EvalOutcome`, as :func:`~team_vla.eval.runner.run_eval`.
     """
     from team_vla.eval.protocol import episode_seed
-    from team_vla.eval.runner import EvalOutcome, _progress, run_spec_for
+    from team_vla.eval.runner import EvalOutcome, RunTally, run_header, run_spec_for, store_result
 
     ray = import_ray()
     say = log or (lambda msg: None)
@@ -413,7 +413,7 @@ def run_eval_ray(
     )
     died = actor_died_errors(ray)
     deaths: collections.Counter[EpisodeKey] = collections.Counter()
-    bar = None
+    tally: RunTally | None = None
     try:
         for _ in range(n):
             pool.start()
@@ -425,30 +425,13 @@ def run_eval_ray(
         store.ensure_run(run, version)
         done = store.finished(run.key)
         todo = [e for e in wanted if e not in done]
-        wanted_set = set(wanted)
-        prior = [
-            bool(r["success"])
-            for r in store.episodes(run.key, status="finished")
-            if EpisodeKey(r["task_id"], r["trial"]) in wanted_set
-        ]
-        successes, finished_count = sum(prior), len(prior)
-        say(
-            f"run {run.key}: {plan.suite}, method {info.method}, model {info.model_id}, max_steps {run.max_steps}; "
-            f"{len(wanted)} episode(s) in this shard, {len(wanted) - len(todo)} already finished; "
-            f"{min(n, len(todo))} Ray worker(s)"
-        )
+        say(f"{run_header(run, plan, info, wanted, todo)}; {min(n, len(todo))} Ray worker(s)")
         for slot in pool.slots[max(1, len(todo)):]:  # more actors than episodes left
             pool.remove(slot)
-        bar = _progress(len(wanted), len(wanted) - len(todo), progress)
-
-        def show() -> None:
-            if finished_count:
-                bar.set_postfix_str(f"success {successes}/{finished_count} = {100 * successes / finished_count:.1f}%")
-
-        show()
+        tally = RunTally(store, run.key, wanted, todo, progress)
         pending = _Pending(todo)
         in_flight: dict[Any, tuple[_Slot, EpisodeKey]] = {}
-        ran = errors = 0
+        errors = 0
         names = pool.reference.tasks
         while len(pending) or in_flight:
             for slot in pool.idle():
@@ -506,23 +489,14 @@ def run_eval_ray(
                 if error is not None:
                     errors += 1
                     say(f"episode task {e.task_id} trial {e.trial} failed with {outcome.error_type}: {error}")
-                if store.mark_finished(
-                    run.key, task_id=e.task_id, trial=e.trial, success=result.success, steps=result.steps,
-                    latencies_ms=result.latencies_ms, kept_stage1=result.kept_stage1, kept_stage2=result.kept_stage2,
-                    timings_ms=result.timings_ms, wall_s=result.wall_s, error=error,
-                    layer_lengths=result.layer_lengths, visual_in=result.visual_in,
-                ):
-                    ran += 1
-                    finished_count += 1
-                    successes += int(result.success and error is None)
+                stored = store_result(store, run.key, e, result, error)
                 if on_episode is not None:
                     on_episode(e, outcome)
-                bar.update(1)
-                show()
-        return EvalOutcome(run.key, len(wanted), len(wanted) - len(todo), ran, successes, errors)
+                tally.record(stored, result.success and error is None)
+        return EvalOutcome(run.key, len(wanted), len(wanted) - len(todo), tally.ran, tally.successes, errors)
     finally:
-        if bar is not None:
-            bar.close()
+        if tally is not None:
+            tally.close()
         pool.close()
 
 

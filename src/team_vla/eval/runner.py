@@ -74,6 +74,59 @@ def _progress(total: int, initial: int, enabled: bool) -> Any:
     )
 
 
+class RunTally:
+    """What a shard has finished, shown on its progress bar with the running success rate:
+    the run's earlier finished episodes in the store, plus each one this call stores (the
+    local runner and the Ray driver count the same way)."""
+
+    def __init__(self, store: ResultStore, run_key: str, wanted: list[EpisodeKey], todo: list[EpisodeKey],
+                 progress: bool) -> None:
+        wanted_set = set(wanted)
+        prior = [bool(r["success"]) for r in store.episodes(run_key, status="finished")
+                 if EpisodeKey(r["task_id"], r["trial"]) in wanted_set]
+        self.successes, self.finished, self.ran = sum(prior), len(prior), 0
+        self.bar = _progress(len(wanted), len(wanted) - len(todo), progress)
+        self._show()
+
+    def _show(self) -> None:
+        if self.finished:
+            self.bar.set_postfix_str(
+                f"success {self.successes}/{self.finished} = {100 * self.successes / self.finished:.1f}%"
+            )
+
+    def record(self, stored: bool, success: bool) -> None:
+        """One episode done: ``stored`` False when another process had finished it already."""
+        if stored:
+            self.ran += 1
+            self.finished += 1
+            self.successes += int(success)
+        self.bar.update(1)
+        self._show()
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def run_header(run: RunSpec, plan: EvalPlan, info: Any, wanted: list[EpisodeKey], todo: list[EpisodeKey]) -> str:
+    """The line a run starts with: its key, what it evaluates and how much is left."""
+    return (
+        f"run {run.key}: {plan.suite}, method {info.method}, model {info.model_id}, max_steps {run.max_steps}; "
+        f"{len(wanted)} episode(s) in this shard, {len(wanted) - len(todo)} already finished"
+    )
+
+
+def store_result(store: ResultStore, run_key: str, e: EpisodeKey, result: EpisodeResult,
+                 error: BaseException | None, video_path: str | None = None) -> bool:
+    """``store.mark_finished`` with everything an episode's result carries; False if another
+    process had finished it already."""
+    return store.mark_finished(
+        run_key, task_id=e.task_id, trial=e.trial, success=result.success, steps=result.steps,
+        latencies_ms=result.latencies_ms, kept_stage1=result.kept_stage1, kept_stage2=result.kept_stage2,
+        timings_ms=result.timings_ms, wall_s=result.wall_s, video_path=video_path, error=error,
+        layer_lengths=result.layer_lengths, visual_in=result.visual_in,
+    )
+
+
 def run_eval(
     plan: EvalPlan,
     policy: Any,
@@ -101,28 +154,11 @@ def run_eval(
     wanted = plan.episodes()
     done = store.finished(run.key)
     todo = [e for e in wanted if e not in done]
-    wanted_set = set(wanted)
-    prior = {
-        EpisodeKey(r["task_id"], r["trial"]): bool(r["success"])
-        for r in store.episodes(run.key, status="finished")
-        if EpisodeKey(r["task_id"], r["trial"]) in wanted_set
-    }
-    successes = sum(prior.values())
-    finished_count = len(prior)
     if log is not None:
-        log(
-            f"run {run.key}: {plan.suite}, method {info.method}, model {info.model_id}, max_steps {run.max_steps}; "
-            f"{len(wanted)} episode(s) in this shard, {len(wanted) - len(todo)} already finished"
-        )
+        log(run_header(run, plan, info, wanted, todo))
     task_list = list(tasks) if tasks is not None else list_tasks(plan.suite)
-    bar = _progress(len(wanted), len(wanted) - len(todo), progress)
-
-    def show() -> None:
-        if finished_count:
-            bar.set_postfix_str(f"success {successes}/{finished_count} = {100 * successes / finished_count:.1f}%")
-
-    show()
-    ran = errors = 0
+    tally = RunTally(store, run.key, wanted, todo, progress)
+    errors = 0
     try:
         by_task: dict[int, list[EpisodeKey]] = {}
         for e in todo:
@@ -173,22 +209,12 @@ def run_eval(
                             close_env(env)
                             env = None
                     video_path = video.finish(result.success, keep=video_all or not result.success) if video else None
-                    if store.mark_finished(
-                        run.key, task_id=e.task_id, trial=e.trial, success=result.success, steps=result.steps,
-                        latencies_ms=result.latencies_ms, kept_stage1=result.kept_stage1,
-                        kept_stage2=result.kept_stage2, timings_ms=result.timings_ms, wall_s=result.wall_s,
-                        video_path=video_path, error=error, layer_lengths=result.layer_lengths,
-                        visual_in=result.visual_in,
-                    ):
-                        ran += 1
-                        finished_count += 1
-                        successes += int(result.success and error is None)
-                    bar.update(1)
-                    show()
+                    stored = store_result(store, run.key, e, result, error, video_path)
+                    tally.record(stored, result.success and error is None)
                     checkpoint()  # between episodes: nothing is lost
             finally:
                 if env is not None:
                     close_env(env)
     finally:
-        bar.close()
-    return EvalOutcome(run.key, len(wanted), len(wanted) - len(todo), ran, successes, errors)
+        tally.close()
+    return EvalOutcome(run.key, len(wanted), len(wanted) - len(todo), tally.ran, tally.successes, errors)
