@@ -253,21 +253,19 @@ def trace_flops(
     ran on (ToMe merges between attention and MLP). Empty or None = the layer's input.
     """
     depth = model.config.text.num_hidden_layers
-    if len(seq_len_per_layer) != depth:
-        raise ValueError(
-            f"seq_len_per_layer needs {depth} entries (one per layer), got {len(seq_len_per_layer)}"
-        )
-    lengths = _per_sample(seq_len_per_layer, sample, "sequence lengths")
-    keys = None
-    if kv_len_per_layer:
-        if len(kv_len_per_layer) != depth:
-            raise ValueError(f"kv_len_per_layer needs {depth} entries (one per layer), got {len(kv_len_per_layer)}")
-        keys = _per_sample(kv_len_per_layer, sample, "key counts")
-    mlps = None
-    if mlp_len_per_layer:
-        if len(mlp_len_per_layer) != depth:
-            raise ValueError(f"mlp_len_per_layer needs {depth} entries (one per layer), got {len(mlp_len_per_layer)}")
-        mlps = _per_sample(mlp_len_per_layer, sample, "MLP token counts")
+
+    def series(rows: list[list[int]] | list[int] | None, name: str, what: str) -> list[int] | None:
+        if not rows:
+            return None
+        if len(rows) != depth:
+            raise ValueError(f"{name} needs {depth} entries (one per layer), got {len(rows)}")
+        return _per_sample(rows, sample, what)
+
+    lengths = series(seq_len_per_layer, "seq_len_per_layer", "sequence lengths")
+    if lengths is None:
+        raise ValueError(f"seq_len_per_layer needs {depth} entries (one per layer), got 0")
+    keys = series(kv_len_per_layer, "kv_len_per_layer", "key counts")
+    mlps = series(mlp_len_per_layer, "mlp_len_per_layer", "MLP token counts")
     return oft_analytic_flops(model, lengths, keys, mlps)
 
 
