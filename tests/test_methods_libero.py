@@ -6,10 +6,6 @@ environments in one process, creating another one fails in ``eglChooseConfig``."
 from __future__ import annotations
 
 import json
-import os
-import sqlite3
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -18,6 +14,9 @@ import team_vla
 from team_vla import cli
 from team_vla.compress.api import make_options
 from team_vla.eval.policy import fit_to_depth
+
+from libero_cli import run_cli_episodes
+from store_rows import episode_rows
 
 pytestmark = pytest.mark.libero
 
@@ -42,30 +41,10 @@ def test_every_registered_method_has_a_case() -> None:
     assert sorted([*CASES, "none", *TEMPORAL]) == sorted(team_vla.methods.available())
 
 
-DRIVER = """
-import json, sys
-from team_vla import cli
-cases, folder = json.loads(sys.argv[1]), sys.argv[2]
-codes = {}
-for method, options in cases.items():
-    print(f"=== {method}", flush=True)
-    codes[method] = cli.main(["eval", "--suite", "libero_spatial", "--random-model", "tiny", "--method", method,
-                              "--tasks", "0", "--trials", "1", "--max-steps", "8", "--db", f"{folder}/{method}.sqlite",
-                              "--no-progress", *options])
-print("CODES " + json.dumps(codes), flush=True)
-"""
-
-
 @pytest.fixture(scope="module")
 def episodes(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, int], str]:
-    folder = tmp_path_factory.mktemp("method_episodes")
-    env = {k: v for k, v in os.environ.items() if k != "TEAM_VLA_DEBUG"}
-    proc = subprocess.run(
-        [sys.executable, "-c", DRIVER, json.dumps({m: c[0] for m, c in CASES.items()}), str(folder)],
-        cwd=folder, env=env, capture_output=True, text=True, timeout=900,
-    )
-    codes = json.loads(proc.stdout.split("CODES ", 1)[1]) if "CODES " in proc.stdout else {}
-    return folder, codes, proc.stdout + proc.stderr[-3000:]
+    cases = {m: c[0] for m, c in CASES.items()}
+    return run_cli_episodes(tmp_path_factory.mktemp("method_episodes"), cases, max_steps=8)
 
 
 @pytest.mark.parametrize("method", list(CASES))
@@ -76,12 +55,7 @@ def test_cli_runs_a_real_episode_with_each_method(episodes, method: str) -> None
     assert codes.get(method) == 0, log
     section = log.split(f"=== {method}", 1)[1].split("===", 1)[0]
     assert "libero_spatial: 0/1 successful" in section
-    conn = sqlite3.connect(str(db))
-    conn.row_factory = sqlite3.Row
-    try:
-        (row,) = [dict(r) for r in conn.execute("SELECT * FROM episodes")]
-    finally:
-        conn.close()
+    (row,) = episode_rows(db)
     assert row["status"] == "finished" and row["steps"] == 8 and row["num_queries"] == 1
     assert row["method"] == method
     parsed = cli.parse_options(options[1::2])

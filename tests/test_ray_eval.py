@@ -19,7 +19,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")  # before `import ray`: a loopback-only cluster
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -50,6 +50,8 @@ from team_vla.eval.store import EpisodeKey, ResultStore  # noqa: E402
 from team_vla.serve.client import ServerUnavailable  # noqa: E402
 from team_vla.serve.process import ServerProcess  # noqa: E402
 from store_rows import episode_rows  # noqa: E402
+from test_eval_errors import task  # noqa: E402,F401  (the fake task fixture)
+from test_eval_libero_run import _wait_for  # noqa: E402
 
 pytestmark = pytest.mark.libero
 cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the fakes below travel to the actors by value
@@ -119,18 +121,6 @@ def _cluster_processes(session: str) -> set[int]:
         frontier = {p for p, parent in parents.items() if parent in frontier} - found
         found |= frontier
     return found
-
-
-def _wait_for(what: str, cond: Callable[[], bool], proc: subprocess.Popen[str], timeout: float) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return
-        if proc.poll() is not None:
-            _, err = proc.communicate()
-            pytest.fail(f"eval exited ({proc.returncode}) before {what}: {err[-3000:]}")
-        time.sleep(0.2)
-    pytest.fail(f"timed out waiting for {what}")
 
 
 class RecordingPolicy:
@@ -361,15 +351,8 @@ class ScriptedPolicy:
         return QueryResult(np.zeros((8, 7)), 1.0, None, None, {})
 
 
-@pytest.fixture()
-def fake_task(tmp_path: Path) -> TaskInfo:
-    init = tmp_path / "task.pruned_init"
-    np.savez(init.with_name(init.name + ".npz"), states=np.arange(50, dtype=np.float64)[:, None].repeat(3, axis=1))
-    return TaskInfo("libero_spatial", 0, "fake_task", "do the fake task", tmp_path / "task.bddl", init)
-
-
 def test_episode_errors_in_actors_are_stored_failures_and_an_abort_stops_the_run(
-    cluster: str, tmp_path: Path, fake_task: TaskInfo
+    cluster: str, tmp_path: Path, task: TaskInfo
 ) -> None:
     """One actor, trials in order: 0 kills its worker (a death cap of 1: stored as WorkerDied),
     1 raises (stored with its error), 2 succeeds, 3 finds the policy server gone (the run
@@ -383,7 +366,7 @@ def test_episode_errors_in_actors_are_stored_failures_and_an_abort_stops_the_run
         with ResultStore(db) as store:
             return run_eval_ray(
                 plan, policy, store, version=team_vla.__version__, options=RayOptions(workers=1), progress=False,
-                log=logs.append, env_factory=FakeEnv, tasks=[fake_task], max_worker_deaths=1,
+                log=logs.append, env_factory=FakeEnv, tasks=[task], max_worker_deaths=1,
             )
 
     with pytest.raises(EpisodeAborted, match="ServerUnavailable: POST http://127.0.0.1:1/act") as raised:
@@ -424,14 +407,14 @@ class TaggedPolicy(ScriptedPolicy):
         return super().query(inputs, instruction)
 
 
-def test_workers_take_the_policy_servers_in_turn(cluster: str, tmp_path: Path, fake_task: TaskInfo) -> None:
+def test_workers_take_the_policy_servers_in_turn(cluster: str, tmp_path: Path, task: TaskInfo) -> None:
     """`--server A --server B --workers 2`: one factory per server, one server per actor, one run."""
     factories = [functools.partial(TaggedPolicy, tag, other, str(tmp_path)) for tag, other in (("a", "b"), ("b", "a"))]
     db = tmp_path / "r.sqlite"
     with ResultStore(db) as store:
         outcome = run_eval_ray(EvalPlan(suite="libero_spatial", tasks=(0,), trials=6), factories, store,
                                version=team_vla.__version__, options=RayOptions(workers=2), progress=False,
-                               env_factory=FakeEnv, tasks=[fake_task])
+                               env_factory=FakeEnv, tasks=[task])
     assert (outcome.ran, outcome.successes) == (6, 6)
     answered = {tag: (tmp_path / tag).read_text().split() for tag in ("a", "b")}
     assert answered["a"] and answered["b"]  # both servers were used
@@ -441,7 +424,7 @@ def test_workers_take_the_policy_servers_in_turn(cluster: str, tmp_path: Path, f
 
 
 def test_ctrl_c_on_the_driver_leaves_the_episode_in_flight_to_be_rerun(
-    cluster: str, tmp_path: Path, fake_task: TaskInfo
+    cluster: str, tmp_path: Path, task: TaskInfo
 ) -> None:
     from team_vla.eval.interrupts import deferred_interrupts
 
@@ -453,7 +436,7 @@ def test_ctrl_c_on_the_driver_leaves_the_episode_in_flight_to_be_rerun(
     def run() -> Any:
         with ResultStore(db) as store, deferred_interrupts():  # as `team-vla eval --ray` runs it
             return run_eval_ray(plan, policy, store, version=team_vla.__version__, options=RayOptions(workers=1),
-                                progress=False, env_factory=FakeEnv, tasks=[fake_task])
+                                progress=False, env_factory=FakeEnv, tasks=[task])
 
     def ctrl_c_once_the_episode_runs() -> None:
         end = time.monotonic() + 120

@@ -8,7 +8,6 @@ break the simulator).
 from __future__ import annotations
 
 import os
-import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -20,6 +19,8 @@ import pytest
 from team_vla.serve.client import PolicyClient
 from team_vla.serve.process import ServerProcess
 
+from store_rows import episode_rows
+
 pytestmark = pytest.mark.libero
 REPO = Path(__file__).resolve().parents[1]
 
@@ -29,15 +30,6 @@ SAME = (
     "max_steps", "num_queries", "kept_stage1_mean", "kept_stage2_mean", "method", "config_json", "model_id",
     "team_vla_version", "device",
 )
-
-
-def _rows(db: Path) -> list[dict[str, Any]]:
-    conn = sqlite3.connect(str(db))
-    conn.row_factory = sqlite3.Row
-    try:
-        return [dict(r) for r in conn.execute("SELECT * FROM episodes ORDER BY task_id, trial")]
-    finally:
-        conn.close()
 
 
 #: runs ``team-vla eval`` in a fresh process (its own EGL/MuJoCo state), saving every chunk
@@ -76,7 +68,7 @@ def _eval(tmp_path: Path, name: str, *args: str) -> tuple[np.ndarray, dict[str, 
         env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    (row,) = _rows(db)
+    (row,) = episode_rows(db)
     return np.load(tmp_path / f"{name}.npy"), row, proc.stdout
 
 

@@ -6,10 +6,6 @@ using the first's frames and cache), in one child process as tests/test_methods_
 from __future__ import annotations
 
 import json
-import os
-import sqlite3
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +16,9 @@ from team_vla.compress.api import make_options
 from team_vla.eval.policy import build_policy, fit_to_depth
 from team_vla.eval.protocol import AGENT_VIEW_KEY, EEF_POS_KEY, EEF_QUAT_KEY, GRIPPER_QPOS_KEY, WRIST_VIEW_KEY
 from team_vla.eval.rollout import run_episode
+
+from libero_cli import run_cli_episodes
+from store_rows import episode_rows
 
 TEMPORAL = ("vla_cache", "specprune")
 
@@ -83,32 +82,10 @@ def test_the_rollout_resets_the_state_at_every_episode_start(method: str) -> Non
         assert infos[-1]["steps_since_query"] == 8  # the policy handed the executed chunk over
 
 
-DRIVER = """
-import json, sys
-import torch
-torch.set_num_threads(1)  # tiny model: with other busy processes, 2 OpenMP threads were many times slower
-from team_vla import cli
-methods, folder = json.loads(sys.argv[1]), sys.argv[2]
-codes = {}
-for method in methods:
-    print(f"=== {method}", flush=True)
-    codes[method] = cli.main(["eval", "--suite", "libero_spatial", "--random-model", "tiny", "--method", method,
-                              "--tasks", "0", "--trials", "1", "--max-steps", "9", "--db", f"{folder}/{method}.sqlite",
-                              "--no-progress"])
-print("CODES " + json.dumps(codes), flush=True)
-"""
-
-
 @pytest.fixture(scope="module")
 def episodes(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, int], str]:
-    folder = tmp_path_factory.mktemp("temporal_episodes")
-    env = {k: v for k, v in os.environ.items() if k != "TEAM_VLA_DEBUG"}
-    proc = subprocess.run(
-        [sys.executable, "-c", DRIVER, json.dumps(list(TEMPORAL)), str(folder)],
-        cwd=folder, env=env, capture_output=True, text=True, timeout=900,
-    )
-    codes = json.loads(proc.stdout.split("CODES ", 1)[1]) if "CODES " in proc.stdout else {}
-    return folder, codes, proc.stdout + proc.stderr[-3000:]
+    cases: dict[str, list[str]] = {m: [] for m in TEMPORAL}
+    return run_cli_episodes(tmp_path_factory.mktemp("temporal_episodes"), cases, max_steps=9, one_thread=True)
 
 
 @pytest.mark.libero
@@ -118,12 +95,7 @@ def test_cli_runs_a_two_query_libero_episode_with_each_temporal_method(episodes,
     assert codes.get(method) == 0, log
     section = log.split(f"=== {method}", 1)[1].split("===", 1)[0]
     assert "libero_spatial: 0/1 successful" in section
-    conn = sqlite3.connect(str(folder / f"{method}.sqlite"))
-    conn.row_factory = sqlite3.Row
-    try:
-        (row,) = [dict(r) for r in conn.execute("SELECT * FROM episodes")]
-    finally:
-        conn.close()
+    (row,) = episode_rows(folder / f"{method}.sqlite")
     assert row["status"] == "finished" and row["steps"] == 9 and row["num_queries"] == 2
     assert row["method"] == method and row["latency_mean_ms"] > 0
     assert json.loads(row["config_json"]) == json.loads(json.dumps(fit_to_depth(make_options(method), 2).to_dict()))
