@@ -101,10 +101,8 @@ def flops_percent_7b(
     if schedule is None:
         return None
     model = seven_b_model()
-    cfg = model.config
-    visual = cfg.num_images * model.vision_backbone.patches_per_image
-    hidden = cfg.text.hidden_size
-    actions = cfg.chunk * cfg.action_dim
+    visual = seven_b_visual_tokens()
+    actions = model.config.chunk * model.config.action_dim
     shares = []
     for instruction in instructions:
         prompt, instr = prompt_tokens(instruction)
@@ -113,8 +111,7 @@ def flops_percent_7b(
         lengths = [0 if v < 0 else int(round(non_visual + v)) for v in schedule]
         flops = trace_flops(model, lengths)
         if method == "team":
-            budget = config.get("merge_budget")
-            flops.method = team_method_flops(instr, visual, int(round(kept_stage1)), budget, instr + actions, hidden)
+            flops.method = _team_own_flops(config, kept_stage1, instr)
         shares.append(100.0 * flops.total / full)
     return sum(shares) / len(shares)
 
@@ -134,7 +131,6 @@ def measured_flops_percent_7b(
     visual tokens kept there) plus every patch of both views.
     """
     model = seven_b_model()
-    cfg = model.config
     seq = [int(round(x)) for x in layer_lengths["seq"]]
     kv = [int(round(x)) for x in layer_lengths.get("kv") or seq]
     mlp = [int(round(x)) for x in layer_lengths.get("mlp") or seq]
@@ -142,7 +138,7 @@ def measured_flops_percent_7b(
         raise ValueError(
             f"layer_lengths needs {SEVEN_B_DEPTH} layers (the 7B depth), got {len(seq)}, {len(kv)} and {len(mlp)}"
         )
-    visual = cfg.num_images * model.vision_backbone.patches_per_image
+    visual = seven_b_visual_tokens()
     non_visual = float(layer_lengths["seq"][0]) - kept_stage1
     if non_visual < 0:
         raise ValueError(
@@ -151,12 +147,18 @@ def measured_flops_percent_7b(
     full = trace_flops(model, [int(round(non_visual + visual))] * SEVEN_B_DEPTH).total
     flops = trace_flops(model, seq, kv_len_per_layer=kv, mlp_len_per_layer=mlp)
     if method == "team" and instructions:
-        hidden, actions = cfg.text.hidden_size, cfg.chunk * cfg.action_dim
-        budget, kept = config.get("merge_budget"), int(round(kept_stage1))
-        own = [team_method_flops(instr, visual, kept, budget, instr + actions, hidden)
-               for instr in (prompt_tokens(i)[1] for i in instructions)]
+        own = [_team_own_flops(config, kept_stage1, prompt_tokens(i)[1]) for i in instructions]
         flops.method = sum(own) / len(own)
     return 100.0 * flops.total / full
+
+
+def _team_own_flops(config: dict[str, Any], kept_stage1: float, instruction_tokens: int) -> float:
+    """TEAM's own matmuls at the 7B shape (its anchors over all 512 patches, its merge ranking
+    against the task text and the action tokens)."""
+    cfg = seven_b_model().config
+    return team_method_flops(instruction_tokens, seven_b_visual_tokens(), int(round(kept_stage1)),
+                             config.get("merge_budget"), instruction_tokens + cfg.chunk * cfg.action_dim,
+                             cfg.text.hidden_size)
 
 
 def seven_b_visual_tokens() -> int:
