@@ -29,8 +29,7 @@ import numpy as np
 import torch
 
 from team_vla import TeamConfig
-from team_vla.bench.flops import team_method_flops, trace_flops
-from team_vla.bench.harness import team_configs
+from team_vla.bench.harness import method_flops, team_configs
 from team_vla.compress.api import make_compressor, make_options
 
 UNNORM = "libero_spatial_no_noops"
@@ -99,16 +98,13 @@ def _forward(model: Any, compressor: Any, images: list[np.ndarray], instruction:
 
 
 def query_flops(model: Any, compressor: Any, spec: Any, stats: Any, n_instr: int) -> float:
-    """Traced FLOPs (keys attended to), the side softmax QK^T of probs-beside-SDPA methods, TEAM's own."""
-    flops = trace_flops(model, stats.seq_len_per_layer, kv_len_per_layer=stats.kv_len_per_layer,
-                        mlp_len_per_layer=stats.mlp_len_per_layer).total
+    """The benchmarks' traced FLOPs (keys attended to, TEAM's own) plus the side softmax QK^T
+    of probs-beside-SDPA methods."""
+    flops = method_flops(model, spec, stats, n_instr)
     d = model.config.text.hidden_size
     if compressor.probs_beside_sdpa:
         for layer in compressor.attention_layers:
             flops += 2.0 * stats.seq_len_per_layer[layer][0] * stats.kv_len_per_layer[layer][0] * d
-    if isinstance(spec, TeamConfig):
-        kept = sum(stats.visual_after_stage1[0]) if stats.visual_after_stage1 else stats.visual_in[0]
-        flops += team_method_flops(n_instr, stats.visual_in[0], kept, spec.merge_budget, n_instr + 56, d)
     return flops
 
 
