@@ -155,24 +155,6 @@ class RowResult:
         return f"{self.successes}/{self.episodes} ({100 * self.successes / self.episodes:.0f} %)"
 
 
-def _aggregate(result: RowResult, rows: Sequence[Any]) -> list[str]:
-    """Counts and query-weighted kept tokens of a run's finished episodes; their instructions."""
-    s1 = s2 = 0.0
-    n1 = n2 = 0
-    for r in rows:
-        n = int(r["num_queries"] or 0)
-        if r["kept_stage1_mean"] is not None and n:
-            s1, n1 = s1 + float(r["kept_stage1_mean"]) * n, n1 + n
-        if r["kept_stage2_mean"] is not None and n:
-            s2, n2 = s2 + float(r["kept_stage2_mean"]) * n, n2 + n
-    result.episodes = len(rows)
-    result.successes = sum(int(r["success"]) for r in rows)
-    result.errors = sum(r["error_type"] is not None for r in rows)
-    result.kept_stage1 = s1 / n1 if n1 else None
-    result.kept_stage2 = s2 / n2 if n2 else None
-    return [r["instruction"] for r in rows]
-
-
 def _row_policy(base: Any, row: Row, depth: int) -> Any:
     """The base policy's model with ``row``'s method attached, identified as that row."""
     import team_vla
@@ -226,6 +208,7 @@ def run_ablation(
     from team_vla.eval.policy import build_policy
     from team_vla.eval.runner import run_eval, run_spec_for
     from team_vla.bench.projection import flops_percent_7b
+    from team_vla.eval.report import aggregate
 
     rows = study_rows(study, plan.suite)
     if random_model is not None and layers is None:
@@ -250,7 +233,10 @@ def run_ablation(
         result = RowResult(row, outcome.run_key, ran=outcome.ran, skipped=outcome.skipped)
         finished = [r for r in store.episodes(outcome.run_key, status="finished")
                     if r["task_id"] in plan.tasks and r["trial"] < plan.trials]
-        instructions = _aggregate(result, finished)
+        agg = aggregate(finished)
+        result.episodes, result.successes, result.errors = agg.episodes, agg.successes, agg.errors
+        result.kept_stage1, result.kept_stage2 = agg.kept_stage1, agg.kept_stage2
+        instructions = [r["instruction"] for r in finished]
         result.flops_percent_7b = flops_percent_7b(policy.info.method, policy.info.config, result.kept_stage1,
                                                    result.kept_stage2, depth, instructions)
         results.append(result)

@@ -38,7 +38,8 @@ def _column(row: Any, name: str) -> Any:
     return row[name] if name in row.keys() else None
 
 
-def _aggregate(rows: list[Any]) -> Aggregate:
+def aggregate(rows: list[Any]) -> Aggregate:
+    """Counts and per-query statistics of finished episode rows (kept tokens weighted by queries)."""
     lat: list[float] = []
     s1_sum = s2_sum = 0.0
     s1_n = s2_n = 0
@@ -89,7 +90,7 @@ def summarize(store: ResultStore | MergedResults) -> dict[str, Any]:
         ]
         task_entries = []
         for task_id in sorted(tasks):
-            agg = _aggregate(tasks[task_id])
+            agg = aggregate(tasks[task_id])
             task_entries.append(
                 {"task_id": task_id, "task_name": tasks[task_id][0]["task_name"], **_agg_dict(agg)}
             )
@@ -107,7 +108,7 @@ def summarize(store: ResultStore | MergedResults) -> dict[str, Any]:
                 "simulator": json.loads(_column(run, "simulator_json") or "{}"),
                 "unfinished_episodes": len(unfinished),
                 "errors": error_list,
-                "suite_total": _agg_dict(_aggregate(finished)),
+                "suite_total": _agg_dict(aggregate(finished)),
                 "tasks": task_entries,
             }
         )
