@@ -117,7 +117,7 @@ def test_fit_to_depth_moves_only_layers_that_do_not_fit() -> None:
     assert fit_to_depth(FastVOptions(), 2).score_layer == 0
     assert fit_to_depth(SparseVLMOptions(), 8).layers == (0, 2, 4)
     assert fit_to_depth(SparseVLMOptions(), 2).layers == (0,) and fit_to_depth(SparseVLMOptions(), 2).fractions == (118 / 576,)
-    assert fit_to_depth(EfficientVLAOptions(skip_layers=(20,)), 4) == EfficientVLAOptions(score_layer=0)
+    assert fit_to_depth(EfficientVLAOptions(skip_layers=(1,)), 3) == EfficientVLAOptions(score_layer=0, skip_layers=(1,))
     assert fit_to_depth(TeamConfig.preset("libero_goal"), 2).merge_layer == 1
 
 

@@ -11,14 +11,17 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Iterable, Protocol
 
 import numpy as np
 
 from team_vla.eval.protocol import PolicyInput, check_chunk
+
+log = logging.getLogger(__name__)
 
 #: (tokens entering each backbone layer, keys each layer's queries attended to, tokens each
 #: layer's MLP ran on); zeros for a layer the method skipped
@@ -176,6 +179,38 @@ def fit_to_depth(config: Any, depth: int) -> Any:
     return dataclasses.replace(config, merge_layer=scaled)
 
 
+def fit_changes(before: Any, after: Any) -> dict[str, tuple[Any, Any]]:
+    """``{option: (value before, value after)}`` for every option a depth fit changed."""
+    if before is after or not dataclasses.is_dataclass(before):
+        return {}
+    return {
+        f.name: (getattr(before, f.name), getattr(after, f.name))
+        for f in dataclasses.fields(before)
+        if getattr(before, f.name) != getattr(after, f.name)
+    }
+
+
+def fit_explicitly(config: Any, depth: int, given: Iterable[str] = ()) -> tuple[Any, dict[str, tuple[Any, Any]]]:
+    """Fit ``config`` to a backbone of ``depth`` layers and say what changed.
+
+    An option the user set (``given``) is never moved: if it does not fit, that is a
+    ``ValueError`` naming the option and the depth (``--option skip_layers=32`` on a
+    2-layer model used to run silently without layer skipping). Published defaults that do
+    not fit a shallow test model move to the same relative depth; the changes are returned
+    (and logged by :func:`build_policy`) so a run never differs from what was asked unseen.
+    """
+    fitted = fit_to_depth(config, depth)
+    changes = fit_changes(config, fitted)
+    moved = sorted(set(changes) & set(given))
+    if moved:
+        name = moved[0]
+        raise ValueError(
+            f"option {name}={changes[name][0]!r} does not fit a backbone of {depth} layers "
+            f"(layers 0..{depth - 1}); fitting would change it to {changes[name][1]!r}"
+        )
+    return fitted, changes
+
+
 def _torch_dtype(name: str) -> Any:
     import torch
 
@@ -263,7 +298,11 @@ def build_policy(
     else:
         if method == "team":
             preset = preset or suite
-        opts = fit_to_depth(opts, backbone_depth(model))
+        depth = backbone_depth(model)
+        opts, changes = fit_explicitly(opts, depth, given=dict(options or {}))
+        if changes:
+            log.warning("method %s fitted to a %d-layer backbone: %s", method, depth,
+                        ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changes.items()))
         team_vla.compress(model, opts)
         config_dict = dataclasses.asdict(opts)
     if isinstance(getattr(type(model), "processor", None), property):

@@ -84,9 +84,21 @@ class EfficientVLAOptions(MethodOptions):
             raise ValueError(f"score_layer {self.score_layer} cannot be in skip_layers {self.skip_layers}")
 
     def fit_to_depth(self, depth: int) -> "EfficientVLAOptions":
-        if self.score_layer <= depth - 2 and all(s < depth for s in self.skip_layers):
+        """``score_layer`` moved to the same relative depth if it does not fit; removed layers
+        come from a calibration of *this* backbone, so one out of range is an error (it used
+        to be dropped with every other entry, silently running without layer skipping)."""
+        bad = [s for s in self.skip_layers if s >= depth]
+        if bad:
+            raise ValueError(f"skip_layers must be in [0, {depth - 1}] for a backbone of {depth} layers, got {list(self.skip_layers)}")
+        if self.score_layer <= depth - 2:
             return self
-        return self.replace(score_layer=fit_layer(self.score_layer, depth, depth - 2), skip_layers=())  # type: ignore[return-value]
+        score = fit_layer(self.score_layer, depth, depth - 2)
+        if score in self.skip_layers:
+            raise ValueError(
+                f"score_layer {self.score_layer} moves to layer {score} on a backbone of {depth} layers, "
+                f"which skip_layers {list(self.skip_layers)} removes"
+            )
+        return self.replace(score_layer=score)  # type: ignore[return-value]
 
     @property
     def budget(self) -> int:
