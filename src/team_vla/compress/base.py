@@ -101,6 +101,11 @@ class SequenceState:
             (index == torch.arange(index.shape[1], device=index.device)).all()
         ):
             return self  # nothing removed: keep the very same tensors (bit-identical path)
+        return self.take(index, valid)
+
+    def take(self, index: Tensor, valid: Tensor) -> "SequenceState":
+        """The sequence ``old[:, index]`` (B, S') with ``~valid`` slots as padding: any order
+        (ToMe's code order puts the unmerged tokens before the merged ones)."""
         hidden = gather_tokens(self.hidden, index)
         hidden = torch.where(valid.unsqueeze(-1), hidden, torch.zeros_like(hidden))
         position_ids = torch.where(valid, gather_tokens(self.position_ids, index), 0)

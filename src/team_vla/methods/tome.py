@@ -11,8 +11,14 @@ published value for an LLM, so the README's off-the-shelf ViT setting ``r=13`` i
 Inside the OFT backbone (peers-single-frame.md 4(f)): only visual tokens merge (over all
 views jointly, alternating in sequence order); the metric is the *pre-RoPE* key (the
 post-RoPE keys the model hands over are rotated back), so position does not mix in; a
-merged token keeps its destination's position id and the survivors stay in position order,
-so the read-out is untouched; ``r`` is capped at half the visual tokens left. As in the
+merged token keeps its destination's position id and, by default (``order="position"``),
+the survivors stay in position order: with RoPE every token carries its own position id, so
+the order changes nothing in a layer, only which tokens the next layer's alternating A/B
+split pairs, and position order keeps that split spatial (neighbouring patches) in every
+layer, as ToMe's first layer has it. ``order="tome"`` is the code's order instead,
+``[unmerged A by best match descending, then all B]`` (``tome/merge.py`` @af95e4b L59-62,
+L80), which changes the A/B split from the second layer on. Either way the read-out is
+untouched; ``r`` is capped at half the visual tokens left. As in the
 code, each layer merges between its attention residual and its MLP (the ``before_mlp``
 hook), from that layer's keys, so every layer's MLP (the last one's too) runs on ``r``
 fewer tokens. With a constant ``r`` every sample of a batch keeps the same count, and
@@ -22,6 +28,7 @@ padding never enters the metric.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -30,7 +37,7 @@ from team_vla.compress.api import register_method
 from team_vla.compress.base import Compressor, SequenceState, Timer
 from team_vla.compress.layout import Role, gather_tokens
 from team_vla.methods.common import rank_desc, visual_slots
-from team_vla.methods.options import MethodOptions, check_bool, check_float, check_int
+from team_vla.methods.options import MethodOptions, check_bool, check_choice, check_float, check_int
 
 
 @dataclass(frozen=True)
@@ -39,16 +46,20 @@ class ToMeOptions(MethodOptions):
     r: visual tokens merged away per layer (0 = keep everything).
     prop_attn: proportional attention (log-size bias on keys in later layers).
     rope_theta: RoPE base of the backbone (Llama-2: 10000), to rotate keys back.
+    order: survivors' sequence order after a merge: "position" (default) or "tome" (the
+        code's ``[unmerged A by score, then B]``); see the module docstring.
     """
 
     r: int = 13
     prop_attn: bool = True
     rope_theta: float = 10000.0
+    order: Literal["position", "tome"] = "position"
 
     def __post_init__(self) -> None:
         check_int("r", self.r, 0)
         check_bool("prop_attn", self.prop_attn)
         check_float("rope_theta", self.rope_theta, 1.0, 1e9)
+        check_choice("order", self.order, ("position", "tome"))
 
 
 def unrotate_keys(k: Tensor, position_ids: Tensor, theta: float) -> Tensor:
@@ -70,17 +81,27 @@ def bipartite_merge(x: Tensor, metric: Tensor, sizes: Tensor, r: int) -> tuple[T
     Returns (x, sizes, kept): B tokens hold their size-weighted merges, ``kept`` (B, N)
     marks the tokens that survive (all but the ``r`` merged A tokens). Ties: lower index.
     """
+    out, new_sizes, kept, _ = bipartite_merge_ordered(x, metric, sizes, r)
+    return out, new_sizes, kept
+
+
+def bipartite_merge_ordered(x: Tensor, metric: Tensor, sizes: Tensor, r: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`bipartite_merge` plus ``order`` (B, N - r): the survivors' indices in the order
+    ToMe's code returns them, ``cat([unmerged A, all B])`` with the unmerged A by their best
+    match descending (``tome/merge.py`` L59-62, L80; the re-sort of L66-68 applies only with
+    a class token, which the visual span has not)."""
     b, n, d = x.shape
     r = min(r, n // 2)
     kept = torch.ones(b, n, dtype=torch.bool, device=x.device)
     if r <= 0:
-        return x, sizes, kept
+        return x, sizes, kept, torch.arange(n, device=x.device).expand(b, n)
     m = torch.nn.functional.normalize(metric.float(), dim=-1)
     a_idx = torch.arange(0, n, 2, device=x.device)
     b_idx = torch.arange(1, n, 2, device=x.device)
     scores = m[:, a_idx] @ m[:, b_idx].transpose(1, 2)  # (B, Na, Nb)
     best, partner = scores.max(dim=-1)
-    src = rank_desc(best)[:, :r]  # A slots merged away, best matches first
+    ranked = rank_desc(best)
+    src = ranked[:, :r]  # A slots merged away, best matches first
     dst = torch.gather(partner, 1, src)
     src_tok, dst_tok = a_idx[src], b_idx[dst]  # (B, r) token slots
     weighted = x.float() * sizes[..., None]
@@ -94,7 +115,8 @@ def bipartite_merge(x: Tensor, metric: Tensor, sizes: Tensor, r: int) -> tuple[T
     touched[rows, dst_tok] = True
     out = torch.where(touched[..., None], merged, x)  # untouched tokens keep their exact values
     kept[rows, src_tok] = False
-    return out, new_sizes, kept
+    order = torch.cat([a_idx[ranked[:, r:]], b_idx.expand(b, -1)], dim=1)
+    return out, new_sizes, kept, order
 
 
 class ToMeCompressor(Compressor):
@@ -142,7 +164,7 @@ class ToMeCompressor(Compressor):
         sizes = gather_tokens(self._sizes, vis_pos)
         x = gather_tokens(state.hidden, vis_pos)
         # every sample holds the same number of visual tokens (constant r), so no padding here
-        merged, new_sizes, kept = bipartite_merge(x, gather_tokens(metric, vis_pos), sizes, self.options.r)
+        merged, new_sizes, kept, order = bipartite_merge_ordered(x, gather_tokens(metric, vis_pos), sizes, self.options.r)
         rows = torch.arange(x.shape[0], device=x.device)[:, None].expand_as(vis_pos)
         hidden = state.hidden.clone()
         hidden[rows, vis_pos] = merged
@@ -152,8 +174,19 @@ class ToMeCompressor(Compressor):
         keep[rows, vis_pos] = kept & vis_valid
         bias = torch.log(all_sizes) if self.options.prop_attn else state.attention_bias
         index, valid = layout.pack_index(keep)
+        if self.options.order == "tome":
+            index = _visual_in_order(index, layout.visual, gather_tokens(vis_pos, order))
         self._sizes = torch.where(valid, gather_tokens(all_sizes, index), torch.ones_like(index, dtype=torch.float32))
-        return SequenceState(hidden, state.position_ids, layout, state.extras, bias).select(keep)
+        return SequenceState(hidden, state.position_ids, layout, state.extras, bias).take(index, valid)
+
+
+def _visual_in_order(index: Tensor, visual: Tensor, ordered: Tensor) -> Tensor:
+    """``index`` (B, S') of the kept slots in position order, its visual entries replaced, in
+    turn, by ``ordered`` (B, V') visual slots (the same V' per row: ToMe's r is constant)."""
+    is_vis = torch.gather(visual, 1, index)
+    out = index.clone()
+    out[is_vis] = ordered.reshape(-1)
+    return out
 
 
 register_method(
