@@ -158,10 +158,13 @@ def test_dynamic_keep_protects_non_visual_and_stops_at_the_floor() -> None:
     assert bool(keep.all())  # ratio 1 is the identity
 
 
-def test_dynamic_stage_in_the_loop_cuts_at_its_layers_by_accumulated_scores() -> None:
-    """Real token geometry, nothing static (black frames): only the dynamic stage acts."""
-    layout = TokenLayout.from_segments([segments(2, 16, 12, 8, 57)], 16)
-    s = layout.seq_len  # 1 + 512 + 1 + 20 + 57 + 1 = 592
+def test_dynamic_stage_ranks_each_camera_alone_and_cuts_after_its_layers() -> None:
+    """Real token geometry, nothing static (black frames): only the dynamic stage acts. The
+    code's rule (modeling_llama.py L1207-1267): after a scoring layer each camera's patches are
+    ranked among themselves, w = linspace(10, 0.1, 256) by rank x sigmoid(10 (L - l)),
+    s = 0 + 0.2 w; after a prune layer has run, the top max(floor(0.8 n), 60 + P + 58) stay."""
+    layout = TokenLayout.from_segments([segments(2, 16, 12, 16, 57)], 16)
+    s = layout.seq_len  # 1 + 512 + 1 + 28 + 57 + 1 = 600
     state = SequenceState(torch.zeros(1, s, 8), torch.arange(s)[None], layout,
                           extras={"frames": torch.zeros(1, 2, 3, 224, 224)})
     opts = SpecPruneOptions(dynamic=True, dynamic_score_layers=(0,), dynamic_prune_layers=(3, 5))
@@ -170,23 +173,33 @@ def test_dynamic_stage_in_the_loop_cuts_at_its_layers_by_accumulated_scores() ->
     c.begin(state)
     assert c.stats.info["static"] == [0, 0] and c.attention_layers == {0}
     probs = torch.zeros(1, 1, s, s)
-    probs[0, 0, :, 1:513] = torch.arange(512, dtype=torch.float32)  # later patches get more attention
+    # agent view (positions 1..256) gets far more attention than the wrist view (257..512); within
+    # each view a later patch gets more: a joint ranking would keep the whole agent view
+    probs[0, 0, :, 1:257] = 1000.0 + torch.arange(256, dtype=torch.float32)
+    probs[0, 0, :, 257:513] = torch.arange(256, dtype=torch.float32)
     c.after_attention(0, probs, state)
-    assert c.before_layer(1, state) is state and c.before_layer(2, state) is state
-    cut = c.before_layer(3, state)
-    n = int(0.8 * s)  # floor(0.8 * 592) = 473 > 60 + 20 + 58
-    assert cut.layout.seq_len == n
+    rank = 255 - torch.arange(256)  # patch p of a view has rank 255 - p in it
+    w = torch.linspace(10, 0.1, 256)[rank] * torch.sigmoid(torch.tensor(10.0 * (8 - 0)))
+    torch.testing.assert_close(c._scores[1:257], 0.2 * w)
+    torch.testing.assert_close(c._scores[257:513], 0.2 * w)
+    # the cut follows layer 3: before layers 1..3 nothing, before layer 4 the cut
+    assert all(c.before_layer(layer, state) is state for layer in (1, 2, 3))
+    cut = c.before_layer(4, state)
+    n = int(0.8 * s)  # 480 > 60 + 28 + 58
+    per_view = (n - (s - 512)) // 2  # 392 visual tokens kept: the best 196 of each camera
+    assert cut.layout.seq_len == n and per_view == 196
     vis_pos = cut.position_ids[0][cut.layout.visual[0]]
-    assert vis_pos.tolist() == list(range(513 - (n - (s - 512)), 513))  # the most attended patches stay
-    again = c.before_layer(5, cut)
-    assert again.layout.seq_len == max(int(0.8 * n), 60 + 20 + 58)
+    assert vis_pos.tolist() == list(range(257 - per_view, 257)) + list(range(513 - per_view, 513))
+    assert c.before_layer(5, cut) is cut
+    again = c.before_layer(6, cut)
+    assert again.layout.seq_len == max(int(0.8 * n), 60 + 28 + 58)
     # a floor that binds stops the stage after its first cut
     c = SpecPruneCompressor(opts.replace(dynamic_min_visual=480))
     c.check_model(8)
     c.begin(state)
     c.after_attention(0, probs, state)
-    cut = c.before_layer(3, state)
-    assert cut.layout.seq_len == 480 + 20 + 58 and c.before_layer(5, cut) is cut
+    cut = c.before_layer(4, state)
+    assert cut.layout.seq_len == 480 + 28 + 58 and c.before_layer(6, cut) is cut
 
 
 # ----------------------------------------------------------------------------- velocity switch

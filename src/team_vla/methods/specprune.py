@@ -14,11 +14,15 @@ From the authors' OpenVLA-OFT code (``alexwhz-sjtu/SpecPrune-VLA`` @d3b06ed, see
   layer 0) ∩ (non-visual ∪ non-static ∪ top-k of layer 0 ∪ top-k of layer 1). Pruned tokens
   vanish as queries and keys; position ids are kept.
 * **Dynamic stage** (``dynamic_prune``, off in the release; ``dynamic=True`` here). A score s
-  per token, 0 at the start; at layers 0, 1 and 12 the visual tokens are ranked by head-mean
-  attention from every position after the visual block, weights ``w = linspace(10, 0.1, n)``
-  by rank times ``sigmoid(10 (L - l))``, ``s <- s + 0.2 (w - s)``. Before layers 5, 10, 15,
-  20, 25 the non-visual tokens get s = +inf and the top ``max(floor(0.8 n), 60 + P + 58)`` of
-  the n current tokens stay (P prompt tokens); once that floor binds, no later cut.
+  per token, 0 at the start; after layers 0, 1 and 12 each camera's visual tokens are ranked
+  *within that camera* by head-mean attention from every position after the visual block,
+  weights ``w = linspace(10, 0.1, n_view)`` by rank times ``sigmoid(10 (L - l))``,
+  ``s <- s + 0.2 (w - s)`` (``modeling_llama.py`` L1207-1232, ``high_attn_score`` L1330-1354).
+  *After* layers 5, 10, 15, 20, 25 have run (the cut sits in the layer loop after the layer's
+  call, L1121-1130 then L1235-1267, so it shortens layer l + 1 on), the non-visual tokens get
+  s = +inf and the top ``max(floor(0.8 n), 60 + P + 58)`` of the n current tokens stay (P
+  prompt tokens, L1247); once that floor binds, no later cut (L1248-1249). Until 2026-12-17
+  the ranking was joint over the cameras and the cut came before those layers.
 * **Velocity switch** (``action_adapter``, on in the release): after every executed action a
   (env units), coarse -> precise if ``|a[0:3]| < 0.4`` or (``|a[0:2]| < 0.1`` and ``a[2] < 0.1``
   and ``|a[3:6]| < 0.2``); precise -> coarse if ``a[2] > 0.2`` or (``|a[3:6]| > 0.3`` and the
@@ -82,7 +86,8 @@ class SpecPruneOptions(MethodOptions):
     layer1_skip: prompt rows of layer 1 start after this many prompt tokens.
     dynamic: the dynamic stage (off in the release).
     dynamic_score_layers / dynamic_prune_layers / dynamic_ratio / dynamic_min_visual / dynamic_decay:
-        its scoring layers, cut layers, kept share, visual floor (60) and update rate (0.2).
+        its scoring layers, cut layers (the cut follows each), kept share, visual floor (60) and
+        update rate (0.2).
     velocity_switch: the coarse/precise controller (on in the release).
     """
 
@@ -133,7 +138,7 @@ class SpecPruneOptions(MethodOptions):
             return tuple(sorted({min(top, max(low, fit_layer(v, depth, top))) for v in values}))
 
         return self.replace(  # type: ignore[return-value]
-            dynamic_score_layers=fit(self.dynamic_score_layers, 0), dynamic_prune_layers=fit(self.dynamic_prune_layers, 1)
+            dynamic_score_layers=fit(self.dynamic_score_layers, 0), dynamic_prune_layers=fit(self.dynamic_prune_layers, 0)
         )
 
 
@@ -194,6 +199,26 @@ def dynamic_update(scores: Tensor, attention: Tensor, layer: int, depth: int, de
     w[order] = torch.linspace(10.0, 0.1, n, device=attention.device)
     w = w * torch.sigmoid(torch.tensor(10.0 * (depth - layer)))
     return scores + decay * (w - scores)
+
+
+def dynamic_update_per_view(
+    scores: Tensor, probs: Tensor, state: SequenceState, layer: int, depth: int, decay: float
+) -> Tensor:
+    """:func:`dynamic_update` for each camera on its own, as the code does (``high_attn_score``
+    once per view, ``modeling_llama.py`` L1209-1232 and L1330-1354): view v's current visual
+    tokens are ranked among themselves by head-mean attention, mean over the rows after the
+    visual block (the code's ``>= 513``), so each view's best gets the top weight. ``scores``
+    is indexed by position (one per token of the full sequence)."""
+    lay, pos = state.layout, state.position_ids[0]
+    vis = lay.visual[0]
+    last_visual = int(pos[vis].max()) if bool(vis.any()) else -1
+    rows = torch.nonzero(lay.valid[0] & ~vis & (pos > last_visual)).flatten()
+    att = probs[0].to(torch.float32).mean(dim=0)[rows].mean(dim=0)  # (S_keys,)
+    out = scores.clone()
+    for view in range(lay.num_views):
+        slots = torch.nonzero(vis & (lay.views[0] == view)).flatten()
+        out[pos[slots]] = dynamic_update(scores[pos[slots]], att[slots], layer, depth, decay)
+    return out
 
 
 def dynamic_keep(scores: Tensor, visual: Tensor, ratio: float, floor: int) -> tuple[Tensor, bool]:
@@ -308,11 +333,7 @@ class SpecPruneCompressor(Compressor):
                     self._top1 = top_k_patches(scores, self._k)
             if o.dynamic and layer in o.dynamic_score_layers and not self._dynamic_done:
                 assert self._scores is not None
-                vis = state.layout.visual[0]
-                last_visual = int(pos[vis].max()) if bool(vis.any()) else -1
-                rows = torch.nonzero(state.layout.valid[0] & ~vis & (pos > last_visual)).flatten()
-                att = probs[0].to(torch.float32).mean(dim=0)[rows].mean(dim=0)[vis]
-                self._scores[pos[vis]] = dynamic_update(self._scores[pos[vis]], att, layer, self._depth, o.dynamic_decay)
+                self._scores = dynamic_update_per_view(self._scores, probs, state, layer, self._depth, o.dynamic_decay)
 
     def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
         o = self.options
@@ -328,7 +349,7 @@ class SpecPruneCompressor(Compressor):
             if layer == 1:
                 self.stats.visual_after_stage1 = [state.layout.visual_per_view()[0].tolist()]
             self.stats.visual_after_stage2 = state.layout.count(Role.VISUAL).tolist()
-        if o.dynamic and layer in o.dynamic_prune_layers and not self._dynamic_done:
+        if o.dynamic and layer - 1 in o.dynamic_prune_layers and not self._dynamic_done:  # after that layer ran
             assert self._scores is not None
             with Timer(self.stats, "method.dynamic", state.hidden.device):
                 pos = state.position_ids[0]
