@@ -190,8 +190,8 @@ def test_sparsevlm_recycles_deleted_tokens_after_the_kept_visual_tokens() -> Non
 
 
 def test_sparsevlm_fixed_counts_scale_with_keep() -> None:
-    assert SparseVLMOptions().counts(512) == [267, 178, 105]
-    assert SparseVLMOptions(keep=118).counts(576) == [300, 200, 118]
+    assert SparseVLMOptions().counts(512) == [267, 178, 98]  # v1.5's 300 : 200 : 110 of 576
+    assert SparseVLMOptions(version="2.0", keep=118).counts(576) == [300, 200, 118]
 
 
 # ----------------------------------------------------------------------------- EfficientVLA

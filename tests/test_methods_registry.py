@@ -29,7 +29,8 @@ def test_available_lists_every_method_with_its_defaults() -> None:
     table = methods.available()
     assert list(table) == NAMES
     assert table["fastv"]["options"] == {"keep": None, "score_layer": 3, "query": "prefill", "per_view": True}
-    assert table["tome"]["options"] == {"r": 13, "prop_attn": True, "rope_theta": 10000.0}
+    assert table["tome"]["options"] == {"r": 13, "prop_attn": True, "rope_theta": 10000.0, "order": "position"}
+    assert table["sparsevlm"]["options"]["version"] == "1.5"
     assert table["team"]["options"]["preset"] is None and table["team"]["options"]["merge_budget"] == 80
     assert table["none"]["options"] == {}
     assert all(isinstance(v["summary"], str) and v["summary"] for v in table.values())
@@ -116,7 +117,7 @@ def test_fit_to_depth_moves_only_layers_that_do_not_fit() -> None:
     assert fit_to_depth(FastVOptions(), 32) == FastVOptions()
     assert fit_to_depth(FastVOptions(), 2).score_layer == 0
     assert fit_to_depth(SparseVLMOptions(), 8).layers == (0, 2, 4)
-    assert fit_to_depth(SparseVLMOptions(), 2).layers == (0,) and fit_to_depth(SparseVLMOptions(), 2).fractions == (118 / 576,)
+    assert fit_to_depth(SparseVLMOptions(), 2).layers == (0,) and fit_to_depth(SparseVLMOptions(), 2).fractions == (110 / 576,)
     assert fit_to_depth(EfficientVLAOptions(skip_layers=(1,)), 3) == EfficientVLAOptions(score_layer=0, skip_layers=(1,))
     assert fit_to_depth(TeamConfig.preset("libero_goal"), 2).merge_layer == 1
 

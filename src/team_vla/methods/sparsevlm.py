@@ -1,27 +1,45 @@
 """SparseVLM (Zhang et al. 2024): text raters score visual tokens at a few layers; pruned
-tokens are partly recycled into merged tokens.
+tokens are partly recycled into merged tokens (v1.5).
 
-Defaults follow the published code's current version (``Gumpest/SparseVLMs`` v2.0, its
-``sparse_token_dict``): fixed visual counts after layers 2, 6 and 15. Its "192 tokens"
-setting keeps 300 / 200 / 118 of LLaVA's 576; here the same fractions of the visual
-tokens (512 for LIBERO -> 267 / 178 / 105). ``keep`` sets the count after the *last*
-pruning layer; the earlier counts scale with it in the same proportions (300 : 200 : 118).
-The recycled (merged) tokens come on top of ``keep``. The paper's rank-adaptive count
-(v1 code: keep ``int(rank(P) * scale + bias)``) is ``schedule="rank"`` with ``rank_scale``
-/ ``rank_bias`` (v1's 192 setting: 13.5, 0).
+Both modes of the published code (``Gumpest/SparseVLMs`` main @26a5f48, which holds v1.5 and
+v2.0 behind the environment variable ``USE_VERSION``, ``llava/model/language_model/score.py``
+L4-5), each with all of its own mechanics, ``version="1.5" | "2.0"``:
 
-Steps (v1/v2 code): raters, once, from the layer-0 input embeddings: ``M = softmax over
-text of E_v E_t^T``, rater = text token whose mean over visual tokens of ``M`` exceeds the
-mean; at pruning layer ``l`` (its own attention, the cut right after it) score = head-mean
-attention from the raters to each visual token, averaged over raters; keep the top ``k``;
-of the deleted, the top ``int(0.3 n) + 1`` by score are clustered (DPC-kNN on their
-layer-``l`` outputs) into ``int(n_r / 10) + 1`` plain-mean tokens, inserted right after the
-kept visual tokens; later layers re-score the survivors (recycled included) with the same
-raters; position ids are re-indexed contiguously (the code's truncated arange;
-``positions="original"`` keeps the original ids, a recycled token taking its cluster
-centre's). Text candidates: in OFT "after the image" would include proprio, the 56 zero
-action embeddings and the stop token, so raters come from the prompt (``rater_tokens``).
-Each sample of a batch gets its own raters and ranking (the reference is batch 1).
+* ``version="1.5"`` (the default, as the code's: ``USE_VERSION`` unset is "1_0", so
+  ``V2_0`` is False). Counts after layers 2/6/15 of the "192 tokens" setting
+  ``[300, 200, 110]`` of LLaVA's 576 (score.py L11), here the same fractions of the 512 visual
+  tokens: 267 / 178 / 98. Scores from the mean over *all* heads (score.py L27). Deleted
+  tokens recycled (modelling_sparse_llama.py L275-307): the top ``int(0.3 n) + 1`` deleted by
+  score, clustered by DPC-kNN (``utils.py::cluster_and_merge``) on the layer's output states
+  into ``int(n_r / 10) + 1`` mean tokens inserted right after the kept visual tokens;
+  positions re-indexed (L302 and L314: the truncated arange).
+* ``version="2.0"``: counts ``[300, 200, 118]`` (score.py L11) -> 267 / 178 / 105; before
+  rating, the attention is divided by the RoPE "gravity" of each query-key pair (L242-251:
+  ``q = k = 1`` rotated at the tokens' positions, ``q k^T / sqrt(hd)``, i.e.
+  ``2 / sqrt(hd) * sum_i cos(theta_i (p_q - p_k))``), then the 14 heads with the largest
+  rater-to-visual mass are kept and averaged (``select_attn_head_by_sum``, score.py L48-55,
+  called at L256-257); no recycling (L273-274); original position ids (L311-312).
+
+Common to both: raters, once, from the layer-0 input embeddings (L198-204): ``M = softmax
+over text of E_v E_t^T`` (no 1/sqrt(d)), rater = text token whose mean over visual tokens of
+``M`` exceeds the mean; at pruning layer ``l`` the layer runs on all tokens and its own
+attention rates (the cut right after it); score = attention from the raters to each visual
+token, averaged over raters (score.py L29-32); keep the top ``min(k, Nv - 1)`` (score.py L41:
+a listed layer always drops at least one token; here at least one visual token also stays,
+where the code would keep none of a single one); later layers re-score the survivors
+(recycled included) with the same raters. ``keep`` sets the count after the *last* pruning
+layer; the earlier counts scale with it in the version's proportions. Recycled tokens come
+on top of ``keep``. ``keep`` >= the visual count at every layer keeps everything (the
+interface's no-op: no probabilities are asked for). The paper's rank-adaptive count (v1
+code: keep ``int(rank(P) * scale + bias)``) is ``schedule="rank"`` with ``rank_scale`` /
+``rank_bias`` (v1's 192 setting: 13.5, 0).
+
+Choices: text candidates: in OFT "after the image" would include proprio, the 56 zero action
+embeddings and the stop token, so raters come from the prompt (``rater_tokens``). Each sample
+of a batch gets its own raters, heads and ranking (the reference is batch 1). A recycled token
+takes its cluster centre's position with ``positions="original"``. ``recycle``,
+``positions``, ``top_heads``, ``rope_correction`` and ``fractions`` default to the version's
+values and can be set one by one (ablations).
 """
 
 from __future__ import annotations
@@ -48,38 +66,61 @@ from team_vla.methods.options import (
     fit_layer,
 )
 
-#: v2.0 "192 tokens" schedule, as fractions of LLaVA's 576 visual tokens
+#: the "192 tokens" schedules (score.py L11), as fractions of LLaVA's 576 visual tokens
+V15_FRACTIONS = (300 / 576, 200 / 576, 110 / 576)
 V2_FRACTIONS = (300 / 576, 200 / 576, 118 / 576)
+VERSIONS = ("1.5", "2.0")
+#: each version's own mechanics (the code's ``V2_0`` branches)
+VERSION_DEFAULTS: dict[str, dict[str, object]] = {
+    "1.5": {"fractions": V15_FRACTIONS, "recycle": True, "positions": "reindex", "top_heads": 0, "rope_correction": False},
+    "2.0": {"fractions": V2_FRACTIONS, "recycle": False, "positions": "original", "top_heads": 14, "rope_correction": True},
+}
 
 
 @dataclass(frozen=True)
 class SparseVLMOptions(MethodOptions):
-    """Attributes:
+    """Attributes (None = the version's value, see the module docstring):
+    version: "1.5" (the code's default) or "2.0" (``USE_VERSION=2_0``).
     keep: visual tokens kept after the last pruning layer (before recycled tokens are
         added); >= the visual count keeps everything. None = the fractions below.
     layers: 0-based pruning layers (their attention scores; the cut follows each).
     fractions: with ``keep=None``, the kept share of the input visual tokens after each
         layer (one per layer, non-increasing).
-    schedule: "fixed" (v2.0 code) or "rank" (paper / v1: ``int(rank * scale + bias)``).
+    schedule: "fixed" (v1.5 / v2.0 code) or "rank" (paper / v1: ``int(rank * scale + bias)``).
     rank_scale, rank_bias: the rank schedule's constants.
-    recycle: merge part of the deleted tokens into recycled tokens (code and paper: on).
+    recycle: merge part of the deleted tokens into recycled tokens (v1.5: on, v2.0: off).
     rater_tokens: text candidates for raters: "prompt" or "instruction".
-    positions: "reindex" (code) or "original" position ids after a cut.
+    positions: "reindex" (v1.5) or "original" (v2.0) position ids after a cut.
+    top_heads: rate with the mean of the heads of largest rater-to-visual mass (v2.0: 14;
+        0 = every head, v1.5).
+    rope_correction: divide the attention by the RoPE gravity before rating (v2.0).
+    rope_theta: RoPE base of the backbone (Llama-2: 10000), for that correction.
     """
 
+    version: Literal["1.5", "2.0"] = "1.5"
     keep: int | None = None
     layers: tuple[int, ...] = (2, 6, 15)
-    fractions: tuple[float, ...] = V2_FRACTIONS
+    fractions: tuple[float, ...] | None = None
     schedule: Literal["fixed", "rank"] = "fixed"
     rank_scale: float = 13.5
     rank_bias: float = 0.0
-    recycle: bool = True
+    recycle: bool | None = None
     rater_tokens: Literal["prompt", "instruction"] = "prompt"
-    positions: Literal["reindex", "original"] = "reindex"
+    positions: Literal["reindex", "original"] | None = None
+    top_heads: int | None = None
+    rope_correction: bool | None = None
+    rope_theta: float = 10000.0
 
     def __post_init__(self) -> None:
+        check_choice("version", self.version, VERSIONS)
+        for name, value in VERSION_DEFAULTS[self.version].items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
         object.__setattr__(self, "layers", coerce_tuple(self.layers))
         object.__setattr__(self, "fractions", coerce_tuple(self.fractions))
+        check_int("top_heads", self.top_heads, 0)
+        check_bool("rope_correction", self.rope_correction)
+        check_float("rope_theta", self.rope_theta, 1.0, 1e9)
         check_int("keep", self.keep, 1, allow_none=True)
         check_layers("layers", self.layers)
         check_choice("schedule", self.schedule, ("fixed", "rank"))
@@ -125,6 +166,31 @@ def select_raters(visual: Tensor, text: Tensor, text_mask: Tensor) -> Tensor:
     raters = (relevance > mean) & text_mask
     none = ~raters.any(dim=1, keepdim=True)
     return torch.where(none, text_mask, raters)  # all equal: every text token rates
+
+
+def rope_gravity(position_ids: Tensor, head_dim: int, theta: float) -> Tensor:
+    """(B, S, S) float32: v2.0's RoPE bias of each query-key pair (modelling_sparse_llama.py
+    L243-250): an all-ones query and key rotated at their positions, ``q k^T / sqrt(hd)``."""
+    inv_freq = 1.0 / (theta ** (torch.arange(0, head_dim, 2, device=position_ids.device, dtype=torch.float32) / head_dim))
+    angles = position_ids.to(torch.float32)[..., None] * inv_freq  # (B, S, hd/2)
+    emb = torch.cat([angles, angles], dim=-1)
+    ones = torch.ones_like(emb)
+    rotated = ones * emb.cos() + torch.cat([-ones[..., head_dim // 2 :], ones[..., : head_dim // 2]], dim=-1) * emb.sin()
+    return rotated @ rotated.transpose(1, 2) / math.sqrt(head_dim)
+
+
+def select_heads(probs: Tensor, raters: Tensor, visual: Tensor, top: int) -> Tensor:
+    """(H,) bool: the ``top`` heads of (H, S, S) attention with the largest summed attention
+    from the ``raters`` rows to the ``visual`` columns (v2.0's ``select_attn_head_by_sum``,
+    score.py L48-55; ties: the lower head). ``top`` 0 or >= H: every head."""
+    h = probs.shape[0]
+    keep = torch.ones(h, dtype=torch.bool, device=probs.device)
+    if top <= 0 or top >= h:
+        return keep
+    mass = probs[:, raters][:, :, visual].to(torch.float32).sum(dim=(1, 2))
+    keep[:] = False
+    keep[rank_desc(mass[None])[0, :top]] = True
+    return keep
 
 
 def rank_keep_count(p: Tensor, scale: float, bias: float) -> int:
@@ -229,7 +295,7 @@ class SparseVLMCompressor(Compressor):
             return
         with Timer(self.stats, "method.score", state.hidden.device):
             vis_pos, vis_valid = visual_slots(state.layout)
-            mean_heads = probs.to(torch.float32).mean(dim=1)  # (B, S, S)
+            mean_heads = self._rated_attention(probs, state)  # (B, S, S)
             per_vis = torch.gather(mean_heads, 2, vis_pos[:, None, :].expand(-1, mean_heads.shape[1], -1))
             w = self._raters.to(torch.float32)
             scores = torch.einsum("bq,bqv->bv", w, per_vis) / w.sum(dim=1, keepdim=True).clamp(min=1)
@@ -241,8 +307,24 @@ class SparseVLMCompressor(Compressor):
                     keep.append(rank_keep_count(p, self.options.rank_scale, self.options.rank_bias))
             else:
                 k = self._counts[self.options.layers.index(layer)]
-                keep = [min(k, n) for n in counts]
+                keep = [max(1, min(k, n - 1)) for n in counts]  # score.py L41: at least one dropped
             self._pending[layer + 1] = (scores.masked_fill(~vis_valid, float("-inf")), keep)
+
+    def _rated_attention(self, probs: Tensor, state: SequenceState) -> Tensor:
+        """(B, S, S) float32 head mean the raters read: v1.5 every head; v2.0 the attention
+        divided by the RoPE gravity, then the mean of the ``top_heads`` heads per sample."""
+        o = self.options
+        p = probs.to(torch.float32)
+        if o.rope_correction:
+            head_dim = state.hidden.shape[-1] // p.shape[1]
+            p = p / rope_gravity(state.position_ids, head_dim, o.rope_theta)[:, None]
+        if not o.top_heads or o.top_heads >= p.shape[1]:
+            return p.mean(dim=1)
+        assert self._raters is not None
+        visual = state.layout.visual
+        return torch.stack(
+            [p[b, select_heads(p[b], self._raters[b], visual[b], o.top_heads)].mean(dim=0) for b in range(p.shape[0])]
+        )
 
     def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
         pending = self._pending.pop(layer, None)
