@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from team_vla.cli.common import PROG
+
 DEFAULT_DB = "results/quickstart.db"
 
 
@@ -29,8 +31,6 @@ def register(sub: Any) -> None:
 
 
 def cmd_quickstart(args: argparse.Namespace) -> int:
-    from team_vla import cli
-
     common = [
         "--suite", args.suite, "--random-model", "tiny", "--tasks", str(args.task), "--trials", "1",
         "--max-steps", str(args.max_steps), "--db", args.db,
@@ -38,9 +38,20 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
     if args.no_progress:
         common.append("--no-progress")
     for method in ("team", "none"):
-        print(f"== {cli.PROG} eval --method {method} {' '.join(common)}", flush=True)
-        rc = cli.main(["eval", "--method", method, *common])
-        if rc:
-            return rc
-    print(f"== {cli.PROG} report --db {args.db}", flush=True)
-    return cli.main(["report", "--db", args.db])
+        print(f"== {PROG} eval --method {method} {' '.join(common)}", flush=True)
+        run_subcommand(["eval", "--method", method, *common])
+    print(f"== {PROG} report --db {args.db}", flush=True)
+    return run_subcommand(["report", "--db", args.db])
+
+
+def run_subcommand(argv: list[str]) -> int:
+    """``team-vla eval|report ARGS`` in this process, its errors left to the command line's
+    handler (the quickstart sits below the parser: it registers only the two it drives)."""
+    from team_vla.cli import eval_command, report_command
+
+    parser = argparse.ArgumentParser(prog=PROG)
+    sub = parser.add_subparsers(dest="command", required=True)
+    eval_command.register(sub)
+    report_command.register(sub)
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)

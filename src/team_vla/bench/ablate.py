@@ -425,19 +425,10 @@ def register(sub: Any) -> None:
 
 
 def cmd_ablate(args: argparse.Namespace) -> int:
-    """Bad input: a ValueError naming the flag (``team-vla: error: ...``, exit 2)."""
-    from team_vla import cli
-
-    try:
-        return _cmd_ablate(args)
-    except cli.CliError as err:  # one error type also under ``python -m team_vla.cli`` (cli imported twice)
-        raise ValueError(str(err)) from None
-
-
-def _cmd_ablate(args: argparse.Namespace) -> int:
+    """Bad input: a ValueError or CliError naming the flag (``team-vla: error: ...``, exit 2)."""
     import team_vla
-    from team_vla import cli
     from team_vla.bench.output import out_dir
+    from team_vla.cli.common import check_device, int_in, log, parse_tasks
     from team_vla.eval.protocol import NUM_INIT_STATES, SUITES
     from team_vla.eval.runner import EvalPlan
     from team_vla.eval.store import ResultStore
@@ -451,36 +442,36 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
     if args.layers is not None:
         if args.random_model is None:
             raise ValueError("--layers only applies to --random-model")
-        cli._int_in("--layers", args.layers, 1, 64)
+        int_in("--layers", args.layers, 1, 64)
     if args.checkpoint is not None and not Path(args.checkpoint).expanduser().is_dir():
         raise ValueError(f"--checkpoint {args.checkpoint}: folder not found")
     if args.latency_layers is not None:
-        cli._int_in("--latency-layers", args.latency_layers, 1, 32)
+        int_in("--latency-layers", args.latency_layers, 1, 32)
         if args.latency_config != "full":
             raise ValueError("--latency-layers applies to --latency-config full")
     if args.latency_config not in ("full", "tiny"):
         raise ValueError(f"--latency-config {args.latency_config!r}: expected full or tiny")
     spec = SUITES[args.suite]
     if args.max_steps is not None:
-        cli._int_in("--max-steps", args.max_steps, 1, spec.max_steps)
-    cli._int_in("--repeats", args.repeats, 1, 1000)
-    cli._int_in("--warmup", args.warmup, 0, 1000)
-    cli._check_device(args.device)
+        int_in("--max-steps", args.max_steps, 1, spec.max_steps)
+    int_in("--repeats", args.repeats, 1, 1000)
+    int_in("--warmup", args.warmup, 0, 1000)
+    check_device(args.device)
     study_rows(args.study, args.suite)  # a suite without a preset fails here, before anything loads
-    plan = EvalPlan(suite=args.suite, tasks=cli.parse_tasks(args.tasks, spec.num_tasks),
-                    trials=cli._int_in("--trials", args.trials, 1, NUM_INIT_STATES), max_steps=args.max_steps,
-                    seed=cli._int_in("--seed", args.seed, 0, 2**31 - 1))
+    plan = EvalPlan(suite=args.suite, tasks=parse_tasks(args.tasks, spec.num_tasks),
+                    trials=int_in("--trials", args.trials, 1, NUM_INIT_STATES), max_steps=args.max_steps,
+                    seed=int_in("--seed", args.seed, 0, 2**31 - 1))
     out = out_dir(args.out)
     store = ResultStore(args.db)
     try:
         ablation = run_ablation(args.study, plan, store, checkpoint=args.checkpoint, random_model=args.random_model,
                                 layers=args.layers, device=args.device, dtype=args.dtype,
-                                version=team_vla.__version__, progress=not args.no_progress, log=cli._log)
+                                version=team_vla.__version__, progress=not args.no_progress, log=log)
     finally:
         store.close()
     if args.latency:
         measure_latency(ablation, config=args.latency_config, device=args.device, repeats=args.repeats,
-                        warmup=args.warmup, truncate_layers=args.latency_layers, log=cli._log)
+                        warmup=args.warmup, truncate_layers=args.latency_layers, log=log)
     command = command_line(args)
     ablation.files = write_outputs(ablation, out, command)
     header, rows = table_rows(ablation)

@@ -255,38 +255,29 @@ def command_line(args: argparse.Namespace) -> str:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    """Bad input: a ValueError naming the flag (``team-vla: error: ...``, exit 2)."""
-    from team_vla import cli
-
-    try:
-        return _cmd_bench(args)
-    except cli.CliError as err:  # one error type also under ``python -m team_vla.cli`` (cli imported twice)
-        raise ValueError(str(err)) from None
-
-
-def _cmd_bench(args: argparse.Namespace) -> int:
-    from team_vla import cli
+    """Bad input: a ValueError or CliError naming the flag (``team-vla: error: ...``, exit 2)."""
     from team_vla.bench.output import out_dir
+    from team_vla.cli.common import check_device, int_in, log
 
     if args.config not in ("full", "tiny"):
         raise ValueError(f"--config {args.config!r}: expected full or tiny")
     if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
         raise ValueError(f"--dtype {args.dtype!r}: expected bfloat16, float32 or float16")
-    cli._int_in("--repeats", args.repeats, 1, 1000)
-    cli._int_in("--warmup", args.warmup, 0, 1000)
+    int_in("--repeats", args.repeats, 1, 1000)
+    int_in("--warmup", args.warmup, 0, 1000)
     if args.fallback_layers is not None:
-        cli._int_in("--fallback-layers", args.fallback_layers, 1, 32)
+        int_in("--fallback-layers", args.fallback_layers, 1, 32)
     if args.truncate_layers is not None:
-        cli._int_in("--truncate-layers", args.truncate_layers, 1, 32)
+        int_in("--truncate-layers", args.truncate_layers, 1, 32)
         if args.config != "full":
             raise ValueError("--truncate-layers applies to --config full")
-    cli._check_device(args.device)
+    check_device(args.device)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
     select_specs(methods)  # bad names fail before the model is built
     out = out_dir(args.out)
     result = run_bench(config=args.config, device=args.device, dtype=args.dtype, methods=methods, repeats=args.repeats,
                        warmup=args.warmup, fallback_layers=args.fallback_layers,
-                       truncate_layers=args.truncate_layers, log=cli._log)
+                       truncate_layers=args.truncate_layers, log=log)
     files = write_bench(result, out, command_line(args))
     print(Path(files["markdown"]).read_text(), end="")
     print("wrote " + ", ".join(files.values()), file=sys.stderr)

@@ -564,7 +564,7 @@ def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
 
 def check_ray_args(args: argparse.Namespace) -> RayOptions | None:
     """The actors' options with ``--ray``, None without (then the other Ray options are refused)."""
-    from team_vla.cli import CliError
+    from team_vla.cli.common import CliError
 
     flags = {"--workers": "workers", "--cpus-per-worker": "cpus_per_worker", "--gpus-per-worker": "gpus_per_worker"}
     given = [flag for flag, name in flags.items() if getattr(args, name, None) is not None]
@@ -626,14 +626,14 @@ def server_urls(args: argparse.Namespace) -> list[str]:
     return list(getattr(args, "servers", None) or ([args.server] if args.server else []))
 
 
-def cmd_eval_ray(args: argparse.Namespace) -> int:
-    """``team-vla eval ... --ray``: validate, connect, run, print the same summary line."""
+def eval_on_ray(args: argparse.Namespace, plan: Any) -> Any:
+    """``team-vla eval ... --ray`` after its checks (``plan``: the checked EvalPlan): connect,
+    run, return the EvalOutcome (the caller prints the same summary line as a local run)."""
     import team_vla
-    from team_vla.cli import CliError, eval_summary, validate_eval_args
+    from team_vla.cli.common import CliError
     from team_vla.eval.interrupts import deferred_interrupts
     from team_vla.eval.store import ResultStore
 
-    plan = validate_eval_args(args)
     options = check_ray_args(args)
     assert options is not None
     try:
@@ -657,5 +657,4 @@ def cmd_eval_ray(args: argparse.Namespace) -> int:
                 ray.shutdown()
     finally:
         store.close()
-    print(eval_summary(plan.suite, outcome, args.db))
-    return 0
+    return outcome

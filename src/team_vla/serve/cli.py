@@ -48,7 +48,7 @@ def register(sub: Any) -> None:
 
 def validate_serve_args(args: argparse.Namespace) -> Any:
     """Check everything cheap before a model is loaded; returns the ServeOptions."""
-    from team_vla.cli import CliError, _check_device, check_method_args
+    from team_vla.cli.common import CliError, check_device, check_method_args
     from team_vla.eval.policy import RANDOM_MODELS
     from team_vla.eval.protocol import SUITES
     from team_vla.serve.server import ServeOptions, read_token
@@ -76,7 +76,7 @@ def validate_serve_args(args: argparse.Namespace) -> Any:
         raise CliError(f"--max-body-mb {args.max_body_mb:g}: expected 0.01..1024")
     if not args.host.strip():
         raise CliError("--host: expected an address such as 127.0.0.1")
-    _check_device(args.device)
+    check_device(args.device)
     token = read_token(args.token_file) if args.token_file is not None else None
     return ServeOptions(
         checkpoint=args.checkpoint, random_model=args.random_model, method=args.method, preset=args.preset,
@@ -87,7 +87,7 @@ def validate_serve_args(args: argparse.Namespace) -> Any:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from team_vla.cli import CliError
+    from team_vla.cli.common import CliError
     from team_vla.serve.server import serve
 
     opts = validate_serve_args(args)

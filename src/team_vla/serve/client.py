@@ -196,7 +196,7 @@ def remote_policy(url: str, *, suite: str, unnorm_key: str | None = None, token:
 # ---------------------------------------------------------------------- `team-vla eval --server`
 def check_eval_server_args(args: Any) -> None:
     """With ``--server`` the model options are the server's: refuse ones that would be ignored."""
-    from team_vla.cli import CliError
+    from team_vla.cli.common import CliError
 
     if args.preset is not None:
         raise CliError("--preset does not apply with --server: the server's method and preset are used (GET /info)")
@@ -214,7 +214,7 @@ def check_eval_server_args(args: Any) -> None:
 
 def remote_policy_from_args(args: Any, suite: str) -> RemotePolicy:
     """The policy of ``team-vla eval --server URL [--token-file F] [--unnorm-key K]``."""
-    from team_vla.cli import CliError
+    from team_vla.cli.common import CliError
     from team_vla.serve.server import read_token
 
     token = read_token(args.token_file) if args.token_file is not None else None

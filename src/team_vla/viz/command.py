@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 
-PRESETS = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 DEFAULT_PRESET = "libero_spatial"
 RANDOM_CAPTION = (
     "random weights (--random-model tiny): which patches become anchors and merge sources is arbitrary; "
@@ -61,7 +60,7 @@ def register(sub: Any) -> None:
 
 # ---------------------------------------------------------------------- checks
 def _split_options(items: list[str], methods: list[str]) -> dict[str, dict[str, Any]]:
-    from team_vla.cli import CliError, parse_options
+    from team_vla.cli.common import CliError, parse_options
 
     grouped: dict[str, list[str]] = {"team": []}
     for item in items:
@@ -78,7 +77,7 @@ def _split_options(items: list[str], methods: list[str]) -> dict[str, dict[str, 
 
 def validate(args: argparse.Namespace) -> dict[str, Any]:
     """Everything cheap, before LIBERO or a model loads; returns the per-method options."""
-    from team_vla.cli import CliError, _check_device
+    from team_vla.cli.common import PRESETS, CliError, check_device
     from team_vla.compress.api import make_options, registry
     from team_vla.eval.protocol import SUITES
 
@@ -126,7 +125,7 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
             make_options(name, **({"preset": preset} if name == "team" else {}), **opts)
         except ValueError as e:
             raise CliError(f"--option ({name}): {e}") from None
-    _check_device(args.device)
+    check_device(args.device)
     out = Path(args.out).expanduser()
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out}: exists and is not a folder")

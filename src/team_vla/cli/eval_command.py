@@ -1,137 +1,18 @@
-"""The ``team-vla`` command line: ``eval`` (LIBERO rollouts) and ``report`` (their results).
-
-Bad input gets one line on stderr (``team-vla: error: ...``) and exit status 2, never a
-traceback (set ``TEAM_VLA_DEBUG=1`` to see one); an interrupted eval (Ctrl-C, SIGTERM)
-exits 130 and resumes when the same command is rerun.
-"""
+"""``team-vla eval``: LIBERO rollouts, here or on Ray workers, stored per episode (resumable)."""
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import re
-import sys
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
+from team_vla.cli.common import DEFAULT_DB, PROG, CliError, check_device, check_method_args, int_in, log
+from team_vla.cli.common import parse_shard, parse_tasks
 from team_vla.eval.protocol import DEFAULT_SEED, NUM_INIT_STATES, SUITES
 
-if __name__ == "__main__":  # `python -m team_vla.cli`: one module, so `from team_vla.cli import CliError` matches
-    sys.modules.setdefault("team_vla.cli", sys.modules[__name__])
 
-PROG = "team-vla"
-EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
-DEFAULT_DB = "team-vla-results.sqlite"
-PRESETS = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
-
-
-class CliError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
-
-
-# ---------------------------------------------------------------------- argument parsing
-def parse_tasks(text: str, num_tasks: int) -> tuple[int, ...]:
-    """``"all"``, ``"0,3"`` or ``"2-5"`` (mixable: ``"0,4-6"``) -> sorted unique task ids."""
-    text = text.strip()
-    if text == "all":
-        return tuple(range(num_tasks))
-    ids: set[int] = set()
-    for part in text.split(","):
-        part = part.strip()
-        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
-        if not m:
-            raise CliError(f"--tasks {text!r}: expected 'all' or ids like '0,3' or '2-5', got {part!r}")
-        lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
-        if lo > hi:
-            raise CliError(f"--tasks {text!r}: range {part!r} runs backwards")
-        ids.update(range(lo, hi + 1))
-    bad = sorted(i for i in ids if not 0 <= i < num_tasks)
-    if bad:
-        raise CliError(f"--tasks: task id {bad[0]} is out of range; expected 0..{num_tasks - 1}")
-    return tuple(sorted(ids))
-
-
-def parse_shard(text: str) -> tuple[int, int]:
-    """``"i/n"`` with 0 <= i < n -> (i, n)."""
-    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
-    if not m:
-        raise CliError(f"--shard {text!r}: expected i/n with 0 <= i < n, e.g. 0/4")
-    i, n = int(m.group(1)), int(m.group(2))
-    if n < 1 or not 0 <= i < n:
-        raise CliError(f"--shard {text!r}: expected i/n with n >= 1 and 0 <= i < n (0-based), got i={i}, n={n}")
-    return i, n
-
-
-def parse_option_value(text: str) -> Any:
-    """``196`` -> 196, ``0.5`` -> 0.5, ``true``/``false``/``none``, ``2,6,15`` -> (2, 6, 15),
-    JSON (``[2, 6]``, ``"x"``), anything else stays a string."""
-    low = text.strip().lower()
-    if low in ("true", "false"):
-        return low == "true"
-    if low in ("none", "null"):
-        return None
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError:
-        if "," in text:
-            return tuple(parse_option_value(p) for p in text.split(",") if p.strip())
-        return text
-    return tuple(value) if isinstance(value, list) else value
-
-
-def parse_options(items: Sequence[str]) -> dict[str, Any]:
-    """``["keep=196", "query=last"]`` -> ``{"keep": 196, "query": "last"}``."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise CliError(f"--option {item!r}: expected KEY=VALUE, e.g. --option keep=196")
-        if key in out:
-            raise CliError(f"--option {key!r} given twice")
-        if key == "preset":
-            raise CliError("--option preset=...: use --preset")
-        out[key] = parse_option_value(value)
-    return out
-
-
-def check_method_args(args: argparse.Namespace) -> dict[str, Any]:
-    """``--method``, ``--option`` and ``--preset`` (eval and serve): the parsed options, checked
-    against the registry before anything heavy loads."""
-    from team_vla.compress.api import make_options, registry
-
-    methods = registry()
-    if args.method not in methods:
-        raise CliError(f"--method {args.method!r}: unknown method; expected one of {', '.join(methods)}")
-    options = parse_options(args.option)
-    try:
-        make_options(args.method, **options)  # unknown or bad options fail here
-    except ValueError as e:
-        raise CliError(f"--option: {e}") from None
-    if args.preset is not None:
-        if args.method != "team":
-            raise CliError("--preset only applies to --method team")
-        if args.preset not in PRESETS:
-            raise CliError(f"--preset {args.preset!r}: expected one of {', '.join(PRESETS)}")
-    return options
-
-
-def _int_in(name: str, value: int, low: int, high: int | None = None) -> int:
-    if value < low or (high is not None and value > high):
-        allowed = f"{low}..{high}" if high is not None else f">= {low}"
-        raise CliError(f"{name} {value}: expected {allowed}")
-    return value
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog=PROG, description="TEAM (Token Expand-And-Merge) for Vision-Language-Action policies"
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
-
+def register(sub: Any) -> None:
+    """Add the ``eval`` subcommand to the CLI's subparsers."""
     ev = sub.add_parser(
         "eval",
         help="run LIBERO episodes under the OpenVLA-OFT protocol and store results per episode",
@@ -179,54 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_ray_arguments(ev)  # --ray, --workers, --cpus-per-worker, --gpus-per-worker (docs/ray.md)
     ev.set_defaults(func=cmd_eval)
 
-    rep = sub.add_parser("report", help="success rate, latency and kept tokens per task and suite")
-    rep.add_argument(
-        "--db", action="append", default=None,
-        help=f"SQLite results file (default {DEFAULT_DB}); repeat to merge the files of separate shard runs",
-    )
-    rep.add_argument("--json", action="store_true", help="print JSON instead of tables")
-    rep.set_defaults(func=cmd_report)
 
-    # ------------------------------------------------------------------ more subcommands
-    # The lead registers further subcommands (``demo``, ``bench``, ...) here, each as
-    #   p = sub.add_parser("name", help=...); p.add_argument(...); p.set_defaults(func=cmd_name)
-    # where ``cmd_name(args) -> int`` raises CliError for bad input.
-    from team_vla import quickstart
-    from team_vla.bench import ablate as ablate_cli
-    from team_vla.bench import command as bench_cli
-    from team_vla.serve import cli as serve_cli
-    from team_vla.viz import command as viz_command
-
-    quickstart.register(sub)
-    serve_cli.register(sub)
-    viz_command.register(sub)
-    ablate_cli.register(sub)
-    bench_cli.register(sub)
-    for register in EXTRA_SUBCOMMANDS:
-        register(sub)
-    return parser
-
-
-#: callables ``register(subparsers)`` adding more subcommands (see build_parser)
-EXTRA_SUBCOMMANDS: list[Callable[[Any], None]] = []
-
-
-# ---------------------------------------------------------------------- eval
-def _check_device(device: str, here: bool = True) -> None:
-    """``here``: the model runs in this process (with --ray it runs on the workers' devices)."""
-    if not re.fullmatch(r"cpu|cuda(:\d+)?|mps", device):
-        raise CliError(f"--device {device!r}: expected cpu, cuda, cuda:N or mps")
-    if here and device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise CliError(f"--device {device}: CUDA is not available on this machine")
-        index = int(device.split(":")[1]) if ":" in device else 0
-        if index >= torch.cuda.device_count():
-            raise CliError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) (0-based)")
-
-
-def _normalise_servers(args: argparse.Namespace) -> None:
+def normalise_servers(args: argparse.Namespace) -> None:
     """``--server`` (repeatable) -> ``args.servers`` (every URL) and ``args.server`` (the first,
     or None): one server for a local run, several only for Ray workers to share."""
     given = getattr(args, "server", None)
@@ -244,16 +79,16 @@ def validate_eval_args(args: argparse.Namespace) -> Any:
     """Check everything cheap before LIBERO or a model is loaded; returns the EvalPlan."""
     from team_vla.eval.runner import EvalPlan
 
-    _normalise_servers(args)
+    normalise_servers(args)
     if args.suite not in SUITES:
         raise CliError(f"--suite {args.suite!r}: unknown suite; expected one of {', '.join(SUITES)}")
     spec = SUITES[args.suite]
     tasks = parse_tasks(args.tasks, spec.num_tasks)
-    trials = _int_in("--trials", args.trials, 1, NUM_INIT_STATES)
+    trials = int_in("--trials", args.trials, 1, NUM_INIT_STATES)
     shard_index, shard_count = parse_shard(args.shard)
     if args.max_steps is not None:
-        _int_in("--max-steps", args.max_steps, 1, spec.max_steps)
-    _int_in("--seed", args.seed, 0, 2**31 - 1)
+        int_in("--max-steps", args.max_steps, 1, spec.max_steps)
+    int_in("--seed", args.seed, 0, 2**31 - 1)
     args.options = check_method_args(args)
     if args.checkpoint is not None:
         folder = Path(args.checkpoint).expanduser()
@@ -284,7 +119,7 @@ def validate_eval_args(args: argparse.Namespace) -> Any:
     from team_vla.eval.distributed import check_ray_args
 
     check_ray_args(args)
-    _check_device(args.device, here=getattr(args, "ray", None) is None)
+    check_device(args.device, here=getattr(args, "ray", None) is None)
     if getattr(args, "server", None) is not None:
         from team_vla.serve.client import check_eval_server_args
 
@@ -302,15 +137,20 @@ def validate_eval_args(args: argparse.Namespace) -> Any:
     )
 
 
-def _log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def cmd_eval(args: argparse.Namespace) -> int:
+    plan = validate_eval_args(args)
     if getattr(args, "ray", None) is not None:  # the same run on Ray actors (docs/ray.md)
-        from team_vla.eval.distributed import cmd_eval_ray
+        from team_vla.eval.distributed import eval_on_ray
 
-        return cmd_eval_ray(args)
+        outcome = eval_on_ray(args, plan)
+    else:
+        outcome = eval_here(args, plan)
+    print(eval_summary(plan.suite, outcome, args.db))
+    return 0
+
+
+def eval_here(args: argparse.Namespace, plan: Any) -> Any:
+    """The checked run ``plan`` in this process; returns the EvalOutcome."""
     import team_vla
     from team_vla.eval.interrupts import deferred_interrupts
     from team_vla.eval.libero_env import list_tasks
@@ -318,7 +158,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from team_vla.eval.runner import run_eval
     from team_vla.eval.store import ResultStore
 
-    plan = validate_eval_args(args)
     video_dir = None
     if args.video_dir is not None:
         from team_vla.eval.video import check_video_dir, check_video_support
@@ -360,7 +199,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 unnorm_key=args.unnorm_key,
             )
         with deferred_interrupts():  # Ctrl-C / SIGTERM stop at the next safe point
-            outcome = run_eval(
+            return run_eval(
                 plan,
                 policy,
                 store,
@@ -369,12 +208,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 video_all=args.video_all,
                 progress=not args.no_progress,
                 tasks=tasks,
-                log=_log,
+                log=log,
             )
     finally:
         store.close()
-    print(eval_summary(plan.suite, outcome, args.db))
-    return 0
 
 
 def eval_summary(suite: str, outcome: Any, db: Any) -> str:
@@ -386,54 +223,3 @@ def eval_summary(suite: str, outcome: Any, db: Any) -> str:
         + (f", {outcome.errors} raised (stored as failures with their errors)" if outcome.errors else "")
         + f"; run {outcome.run_key} in {db} (see: {PROG} report --db {db})"
     )
-
-
-# ---------------------------------------------------------------------- report
-def cmd_report(args: argparse.Namespace) -> int:
-    from team_vla.eval.report import format_report, open_results, summarize
-
-    paths = [Path(p).expanduser() for p in (args.db or [DEFAULT_DB])]
-    for path in paths:
-        if not path.is_file():
-            raise CliError(f"--db {path}: results database not found")
-    store = open_results(paths)
-    try:
-        summary = summarize(store)
-    finally:
-        store.close()
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        print(format_report(summary), end="")
-    return 0
-
-
-# ---------------------------------------------------------------------- entry point
-def _user_errors() -> tuple[type[BaseException], ...]:
-    from team_vla.eval.libero_env import LiberoUnavailable
-
-    return (CliError, ValueError, FileNotFoundError, LiberoUnavailable)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI; returns the exit status (``sys.exit(main())``)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        print(
-            f"{PROG}: interrupted; finished episodes are stored, rerun the same command to resume",
-            file=sys.stderr,
-        )
-        return EXIT_INTERRUPTED
-    except _user_errors() as err:
-        if os.environ.get("TEAM_VLA_DEBUG"):
-            raise
-        msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        print(f"{PROG}: error: {msg}", file=sys.stderr)
-        return EXIT_USAGE
-
-
-if __name__ == "__main__":
-    sys.exit(main())
