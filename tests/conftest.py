@@ -81,7 +81,7 @@ def small_checkpoint(golden_dir: Path, tmp_path_factory: pytest.TempPathFactory)
 def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``OFTConfig.tiny()`` with recipe weights (= ``OpenVLAOFT.random(tiny, seed=0)``), 2 shards."""
     from team_vla.models.openvla_oft import OFTConfig, write_official_checkpoint
-    from team_vla.models.openvla_oft.recipe import model_names_shapes
+    from team_vla.models.openvla_oft.model import model_names_shapes
     from team_vla.models.openvla_oft.stats import synthetic_libero_stats
 
     config = OFTConfig.tiny()

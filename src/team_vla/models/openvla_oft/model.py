@@ -42,7 +42,7 @@ from team_vla.models.openvla_oft.stats import (
 from team_vla.models.openvla_oft.vision import FusedVisionBackbone
 from team_vla.models.fast_fill import fill_from_pool, normal_pool
 
-__all__ = ["OFTOutput", "OpenVLAOFT"]
+__all__ = ["OFTOutput", "OpenVLAOFT", "model_names_shapes"]
 
 # Models with more parameters than this get the fast (pool-tiled) random fill by default.
 _FAST_INIT_THRESHOLD = 300_000_000
@@ -379,3 +379,15 @@ def _recipe_name(full_name: str) -> str:
     group, _, rest = full_name.partition(".")
     return rest if group in ("action_head", "proprio_projector") else full_name
 
+
+def model_names_shapes(config: OFTConfig) -> dict[str, list[tuple[str, tuple[int, ...]]]]:
+    """Names and shapes a checkpoint for ``OpenVLAOFT(config)`` must hold (used ones only).
+
+    Built on the meta device (no memory); feed it to
+    :func:`~team_vla.models.openvla_oft.recipe.write_official_checkpoint` to make a folder for
+    any config, e.g. ``OFTConfig.tiny()``. Here, not in ``recipe``: it needs the model, which
+    imports the recipe.
+    """
+    with torch.device("meta"):
+        model = OpenVLAOFT(config)
+    return {g: list(d.items()) for g, d in ckpt.expected_names_shapes(model).items()}

@@ -24,7 +24,6 @@ __all__ = [
     "recipe_state_dict",
     "normalize_names_shapes",
     "write_official_checkpoint",
-    "model_names_shapes",
     "GROUPS",
 ]
 
@@ -82,20 +81,6 @@ def normalize_names_shapes(names_shapes: Mapping[str, Any]) -> NamesShapes:
     return out
 
 
-def model_names_shapes(config: Any) -> NamesShapes:
-    """Names and shapes a checkpoint for ``OpenVLAOFT(config)`` must hold (used ones only).
-
-    Built on the meta device (no memory); feed it to :func:`write_official_checkpoint`
-    to make a folder for any config, e.g. ``OFTConfig.tiny()``.
-    """
-    from team_vla.models.openvla_oft.checkpoint import expected_names_shapes
-    from team_vla.models.openvla_oft.model import OpenVLAOFT
-
-    with torch.device("meta"):
-        model = OpenVLAOFT(config)
-    return {g: list(d.items()) for g, d in expected_names_shapes(model).items()}
-
-
 def _split_balanced(rows: list[tuple[str, tuple[int, ...]]], shards: int) -> list[list[tuple[str, tuple[int, ...]]]]:
     total = sum(math.prod(s) for _, s in rows)
     target = total / shards
@@ -123,7 +108,7 @@ def write_official_checkpoint(
     """Write recipe weights as an official OpenVLA-OFT checkpoint folder; returns the folder.
 
     ``names_shapes``: ``config_<case>.json["state_dict"]``, ``names_shapes_full.json`` or
-    :func:`model_names_shapes`. ``checkpoint_config`` becomes ``config.json`` and
+    :func:`team_vla.models.openvla_oft.model.model_names_shapes`. ``checkpoint_config`` becomes ``config.json`` and
     ``norm_stats`` ``dataset_statistics.json``; no tokenizer files are written.
 
     ``shards == 1`` writes a single ``model.safetensors`` (no index); otherwise

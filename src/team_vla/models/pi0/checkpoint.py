@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from team_vla.models.pi0.config import Pi0Config
+from team_vla.models.pi0.precision import keeps_float32
 from team_vla.models.pi0.protocol import NormStats
 
 __all__ = ["CheckpointFolder", "inspect_folder", "load_state", "read_norm_stats", "save_folder"]
@@ -132,8 +133,6 @@ def expected_shapes(model: nn.Module) -> dict[str, tuple[int, ...]]:
 def load_state(model: nn.Module, ck: CheckpointFolder, dtype: torch.dtype, device: torch.device) -> None:
     """Assign every tensor (cast per openpi's precision policy) into a meta-built model."""
     from safetensors import safe_open
-
-    from team_vla.models.pi0.model import keeps_float32
 
     want = expected_shapes(model)
     names = [n[len(ck.prefix) :] for n in ck.tensor_names]

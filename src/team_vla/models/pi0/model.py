@@ -39,6 +39,7 @@ from team_vla.config import TeamConfig
 from team_vla.models.pi0.config import Pi0Config
 from team_vla.models.pi0.gemma import ExpertGemma, PrefixGemma, PrefixKV
 from team_vla.models.pi0.presets import team_preset
+from team_vla.models.pi0.precision import keeps_float32
 from team_vla.models.pi0.prefix import prefix_layout, prefix_position_ids
 from team_vla.models.pi0.protocol import ACTION_DIM, NormStats, libero_frame, synthetic_norm_stats
 from team_vla.models.pi0.recipe import recipe_tensor
@@ -50,23 +51,6 @@ __all__ = ["Pi0", "PrefixCache", "keeps_float32", "sinusoidal_time_embedding"]
 
 # Models with more parameters than this get the fast (pool-tiled) random fill by default.
 _FAST_INIT_THRESHOLD = 300_000_000
-
-#: name fragments of tensors openpi keeps float32 in a bfloat16 model (golden
-#: ``names_shapes_full.json``): SigLIP's patch and position embeddings, every Gemma norm
-#: (adaRMS ``dense`` included) and the projections outside PaliGemma.
-_FLOAT32_FRAGMENTS = (
-    "vision_tower.vision_model.embeddings.patch_embedding.",
-    "vision_tower.vision_model.embeddings.position_embedding.",
-    "input_layernorm",
-    "post_attention_layernorm",
-    "model.norm",
-)
-
-
-def keeps_float32(name: str) -> bool:
-    """True for a tensor openpi keeps float32 whatever the model dtype."""
-    return not name.startswith("paligemma_with_expert.") or any(f in name for f in _FLOAT32_FRAGMENTS)
-
 
 def sinusoidal_time_embedding(t: Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> Tensor:
     """openpi's sine-cosine embedding of (B,) times, computed in float64, returned float32."""
