@@ -20,6 +20,7 @@ from team_vla.eval.policy import fit_to_depth
 from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
 from team_vla.serve import wire
 from team_vla.serve.engine import Batcher, Engine
+from team_vla.serve.prepare import Prepared, Preparer
 from team_vla.serve.rows import RowwiseCompressor, join_rows, split_rows
 from team_vla.serve.wire import RequestError, parse_request
 
@@ -220,8 +221,9 @@ def test_rowwise_refuses_a_shared_instance() -> None:
 
 
 # ---------------------------------------------------------------------- batcher
-def _request(o: dict[str, Any], **kw: Any) -> wire.ActRequest:
-    return _parse({**json.loads(json_numpy.dumps(o)), **kw})
+def _request(model: OpenVLAOFT, o: dict[str, Any], **kw: Any) -> Prepared:
+    """A raw-frame request, prepared as the server's workers prepare it."""
+    return Preparer(model, image_mode="raw")(json.dumps({**json.loads(json_numpy.dumps(o)), **kw}).encode())
 
 
 def test_batcher_gathers_concurrent_requests_and_keeps_episodes_apart(tiny: OpenVLAOFT) -> None:
@@ -231,7 +233,7 @@ def test_batcher_gathers_concurrent_requests_and_keeps_episodes_apart(tiny: Open
     obs = [_obs(70 + i) for i in range(5)]
     # episodes a, b, c, a, d: the second 'a' must wait for the next forward
     eps = ["a", "b", "c", "a", "d"]
-    futures = [batcher.submit(_request(o, episode=e)) for o, e in zip(obs, eps)]
+    futures = [batcher.submit(_request(tiny, o, episode=e, reset=i != 3)) for i, (o, e) in enumerate(zip(obs, eps))]
     batcher.start()
     answers = [f.result(timeout=60) for f in futures]
     batcher.stop()
@@ -251,12 +253,16 @@ def test_reset_restarts_one_episode_only(tiny: OpenVLAOFT) -> None:
     o = _obs(80)
 
     def kept(**kw: Any) -> float:
-        return batcher.submit(_request(o, **kw)).result(timeout=60).kept_stage2
+        return batcher.submit(_request(tiny, o, **kw)).result(timeout=60).kept_stage2
 
-    assert [kept(episode="x"), kept(episode="x"), kept(episode="y"), kept(episode="x", reset=True)] == [511, 510, 511, 511]
+    assert [kept(episode="x", reset=True), kept(episode="x"), kept(episode="y", reset=True),
+            kept(episode="x", reset=True)] == [511, 510, 511, 511]
     assert [kept(episode="y"), kept(), kept()] == [510, 511, 511]  # no id: a fresh episode each time
+    with pytest.raises(RequestError) as expired:  # an id the server holds no state for must say reset
+        batcher.submit(_request(tiny, o, episode="z")).result(timeout=60)
+    assert expired.value.status == 409 and expired.value.field == "episode" and "reset" in expired.value.message
     with pytest.raises(RequestError) as info:
-        batcher.submit(_request(o, unnorm_key="nope"))
+        batcher.submit(_request(tiny, o, unnorm_key="nope"))
     assert info.value.field == "unnorm_key" and "libero_goal_no_noops" in info.value.message
     batcher.stop()
 
@@ -264,9 +270,9 @@ def test_reset_restarts_one_episode_only(tiny: OpenVLAOFT) -> None:
 def test_a_model_error_fails_only_its_own_request(tiny: OpenVLAOFT, caplog: pytest.LogCaptureFixture) -> None:
     team_vla.compress(tiny, None)
     batcher = Batcher(Engine(tiny, KEY), max_batch=4, max_wait_s=0.5)
-    bad = _request(_obs(90))
-    object.__setattr__(bad, "images", (bad.images[0], np.zeros((0, 5, 3), np.uint8)))  # slips past validation
-    futures = [batcher.submit(r) for r in (_request(_obs(91)), bad, _request(_obs(92)))]
+    bad = _request(tiny, _obs(90))
+    object.__setattr__(bad, "pixel_values", torch.zeros(12, 5, 5))  # slips past validation
+    futures = [batcher.submit(r) for r in (_request(tiny, _obs(91)), bad, _request(tiny, _obs(92)))]
     batcher.start()
     ok1 = futures[0].result(timeout=60)
     with pytest.raises(Exception) as info:
@@ -282,13 +288,13 @@ def test_stop_answers_what_is_queued(tiny: OpenVLAOFT) -> None:
     team_vla.compress(tiny, None)
     batcher = Batcher(Engine(tiny, KEY), max_batch=8, max_wait_s=30.0)
     batcher.start()
-    futures = [batcher.submit(_request(_obs(95 + i))) for i in range(2)]
+    futures = [batcher.submit(_request(tiny, _obs(95 + i))) for i in range(2)]
     stopper = threading.Thread(target=batcher.stop)
     stopper.start()  # long before the 30 s wait would have ended
     stopper.join(timeout=60)
     assert all(f.result(timeout=0).batch_size == 2 for f in futures)
     with pytest.raises(RuntimeError, match="shutting down"):
-        batcher.submit(_request(_obs(99)))
+        batcher.submit(_request(tiny, _obs(99)))
 
 
 # ---------------------------------------------------------------------- CLI checks

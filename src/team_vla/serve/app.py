@@ -1,9 +1,16 @@
 """The FastAPI app: ``POST /act`` (official wire format), ``GET /health``, ``GET /info``.
 
 Every failure is JSON: ``{"error": ..., "field": ...}`` with a 4xx for the client's
-mistakes (400 malformed JSON, 401 no/wrong token, 413 body too large, 422 a field that is
-missing or wrong) and ``{"error": ..., "id": ...}`` with a 500 for the server's own (the id
-is logged with the traceback). The app never answers a bad request with a 200.
+mistakes (400 malformed JSON, 401 no/wrong token, 408 body too slow, 409 episode state
+expired, 413 body too large, 422 a field that is missing or wrong), a 503 (with
+``Retry-After``) when the queue is full or the server is stopping, a 504 when a request's
+deadline passed before its forward, and ``{"error": ..., "id": ...}`` with a 500 for the
+server's own failures (the id is logged with the traceback). The app never answers a bad
+request with a 200.
+
+The event loop only moves bytes: parsing, decoding and the image pipeline run on a worker
+pool (:mod:`team_vla.serve.prepare`), the forward on the batcher's thread, so a large body
+never stalls other clients or ``/health``.
 """
 
 from __future__ import annotations
@@ -13,23 +20,30 @@ import hmac
 import json
 import logging
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
-from typing import Any, AsyncIterator
+from typing import Any, AsyncIterator, Awaitable, Callable
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
+from starlette.requests import ClientDisconnect
 
-from team_vla.serve.engine import Answer, Batcher, ModelError
-from team_vla.serve.wire import DEFAULT_MAX_BODY, RequestError, encode_chunk, parse_request
+from team_vla.serve.engine import Answer, Batcher, DeadlineExceeded, ModelError, QueueFull
+from team_vla.serve.prepare import Preparer
+from team_vla.serve.limits import DEFAULT_BODY_TIMEOUT_S, DEFAULT_MAX_BODY, DEFAULT_WORKERS
+from team_vla.serve.wire import RequestError, encode_chunk
 
 log = logging.getLogger("team_vla.serve")
 
 STATS_HEADER = "X-Team-Vla-Stats"
+AUTHED = "team_vla.authed"  # scope key: the request carried the right token
 
 
-def _error(err: RequestError) -> JSONResponse:
-    headers = {"WWW-Authenticate": "Bearer"} if err.status == 401 else None
-    return JSONResponse(err.as_json(), status_code=err.status, headers=headers)
+def _error(err: RequestError, headers: dict[str, str] | None = None) -> JSONResponse:
+    headers = dict(headers or {})
+    if err.status == 401:
+        headers["WWW-Authenticate"] = "Bearer"
+    return JSONResponse(err.as_json(), status_code=err.status, headers=headers or None)
 
 
 def token_ok(header: str | None, token: str) -> bool:
@@ -39,7 +53,29 @@ def token_ok(header: str | None, token: str) -> bool:
     scheme, _, given = header.partition(" ")
     if scheme.lower() != "bearer":
         return False
-    return hmac.compare_digest(given.strip().encode("utf-8"), token.encode("utf-8"))
+    return hmac.compare_digest(given.strip().encode("utf-8", "replace"), token.encode("utf-8"))
+
+
+class BearerAuth:
+    """Pure ASGI middleware: every path needs the token, except ``GET /health``, which then
+    answers only ``{"status": "ok"}`` (a liveness probe needs no secret and learns nothing)."""
+
+    def __init__(self, app: Any, token: str) -> None:
+        self.app, self.token = app, token
+
+    async def __call__(self, scope: dict[str, Any], receive: Callable[..., Awaitable[Any]],
+                       send: Callable[..., Awaitable[None]]) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        header = next((v.decode("latin-1") for k, v in scope.get("headers", []) if k == b"authorization"), None)
+        authed = token_ok(header, self.token)
+        if not authed and scope.get("path") != "/health":
+            response = _error(RequestError("Authorization", "expected 'Authorization: Bearer <token>'", status=401))
+            await response(scope, receive, send)
+            return
+        scope[AUTHED] = authed
+        await self.app(scope, receive, send)
 
 
 async def read_body(request: Request, limit: int) -> bytes:
@@ -80,12 +116,19 @@ def stats_header(answer: Answer) -> str:
 def create_app(
     batcher: Batcher,
     info: dict[str, Any],
+    preparer: Preparer,
     *,
     token: str | None = None,
     max_body: int = DEFAULT_MAX_BODY,
+    body_timeout_s: float = DEFAULT_BODY_TIMEOUT_S,
+    workers: int = DEFAULT_WORKERS,
+    drain_s: float | None = None,
 ) -> FastAPI:
-    """The app around a started-on-startup batcher; ``info`` is what ``GET /info`` returns."""
-    engine = batcher.engine
+    """The app around a started-on-startup batcher; ``info`` is what ``GET /info`` returns.
+
+    ``workers`` threads prepare requests (parse, decode, image pipeline) beside the forward.
+    """
+    pool = ThreadPoolExecutor(max(1, workers), thread_name_prefix="team-vla-prepare")
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
@@ -94,26 +137,18 @@ def create_app(
             yield
         finally:
             # uvicorn runs this after in-flight requests were answered (graceful shutdown)
-            await asyncio.get_running_loop().run_in_executor(None, batcher.stop)
+            await asyncio.get_running_loop().run_in_executor(None, batcher.stop, drain_s)
+            pool.shutdown(wait=False, cancel_futures=True)
 
     app = FastAPI(title="team-vla policy server", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
-
-    @app.middleware("http")
-    async def authenticate(request: Request, call_next: Any) -> Response:
-        if token is not None and not token_ok(request.headers.get("authorization"), token):
-            return _error(RequestError("Authorization", "expected 'Authorization: Bearer <token>'", status=401))
-        return await call_next(request)
+    if token is not None:
+        app.add_middleware(BearerAuth, token=token)
 
     @app.get("/health")
-    async def health() -> dict[str, Any]:
-        return {
-            "status": "ok",
-            "pending": batcher.pending,
-            "batches": batcher.batches,
-            "answered": batcher.answered,
-            "largest_batch": batcher.largest_batch,
-            "episodes": len(engine.sessions),
-        }
+    async def health(request: Request) -> dict[str, Any]:
+        if token is not None and not request.scope.get(AUTHED):
+            return {"status": "ok"}
+        return {"status": "ok", **batcher.summary()}
 
     @app.get("/info")
     async def get_info() -> dict[str, Any]:
@@ -121,22 +156,51 @@ def create_app(
 
     @app.post("/act")
     async def act(request: Request) -> Response:
+        loop = asyncio.get_running_loop()
         try:
-            body = await read_body(request, max_body)
-            req = parse_request(body, num_images=engine.num_images, proprio_dim=engine.proprio_dim)
-            future = batcher.submit(req)
+            body = await asyncio.wait_for(read_body(request, max_body), body_timeout_s)
+        except TimeoutError:
+            return _error(RequestError("body", f"not received within {body_timeout_s:g} s (--body-timeout-s)",
+                                       status=408), {"Connection": "close"})
+        except ClientDisconnect:
+            log.info("a client hung up before its request body was read")
+            return Response(status_code=400)  # nobody reads it
         except RequestError as err:
             return _error(err)
+        try:
+            prepared = await loop.run_in_executor(pool, preparer, body)
+            future = batcher.submit(prepared)
+        except RequestError as err:
+            return _error(err)
+        except QueueFull as err:
+            return JSONResponse({"error": str(err), "field": None}, status_code=503,
+                                headers={"Retry-After": str(err.retry_after_s)})
         except RuntimeError as err:  # shutting down
             return JSONResponse({"error": str(err), "field": None}, status_code=503)
+        answer_future = asyncio.wrap_future(future)
+        hang_up = asyncio.ensure_future(_disconnected(request))
         try:
-            answer: Answer = await asyncio.wrap_future(future)
+            await asyncio.wait({answer_future, hang_up}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            hang_up.cancel()
+        if not answer_future.done():  # the client is gone: drop its request unless it already runs
+            future.cancel()
+            answer_future.cancel()
+            log.info("a client hung up while its request waited (episode=%r)", prepared.request.episode)
+            return Response(status_code=400)  # nobody reads it
+        try:
+            answer: Answer = answer_future.result()
+        except RequestError as err:  # episode state expired
+            return _error(err)
+        except DeadlineExceeded as err:
+            return JSONResponse({"error": str(err), "field": None}, status_code=504)
         except ModelError as err:
             return JSONResponse(
                 {"error": f"the model failed on this request; the server log has the traceback under id {err.error_id}",
                  "id": err.error_id},
                 status_code=500,
             )
+        req = prepared.request
         content = encode_chunk(answer.actions, double_encoded=req.double_encoded, key=req.array_key)
         return JSONResponse(content, headers={STATS_HEADER: stats_header(answer)})
 
@@ -148,3 +212,12 @@ def create_app(
                             status_code=500)
 
     return app
+
+
+async def _disconnected(request: Request) -> None:
+    """Returns once the client has hung up (after its body was read, the next ASGI message
+    is ``http.disconnect``; uvicorn also sends it once the response is complete)."""
+    while True:
+        message = await request.receive()
+        if message["type"] == "http.disconnect":
+            return

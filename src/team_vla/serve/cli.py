@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from team_vla.serve.wire import DEFAULT_MAX_BODY
+from team_vla.serve import limits as L
 
 MAX_BATCH = 256
 MAX_WAIT_MS = 10_000.0
+MAX_QUEUE = 100_000
+MAX_WORKERS = 64
 
 
 def register(sub: Any) -> None:
@@ -17,7 +19,7 @@ def register(sub: Any) -> None:
         help="serve a policy over HTTP (POST /act, wire-compatible with OpenVLA-OFT's deploy.py), batching requests",
         description="Serve a policy over HTTP: POST /act takes the official OpenVLA-OFT payload (json-numpy or "
         "double-encoded) and answers the action chunk; GET /health, GET /info. Binds 127.0.0.1 by default. "
-        "SIGTERM answers the requests in flight, then exits.",
+        "SIGTERM answers the requests in flight (for at most --drain-s), then exits; a second signal exits at once.",
     )
     model = p.add_mutually_exclusive_group(required=True)
     model.add_argument("--checkpoint", metavar="DIR", help="folder of an OpenVLA-OFT LIBERO checkpoint (read-only)")
@@ -41,8 +43,38 @@ def register(sub: Any) -> None:
                    help=f"longest wait for a batch to fill after its first request, 0..{MAX_WAIT_MS:g} ms (default 5)")
     p.add_argument("--token-file", default=None,
                    help="file holding a bearer token; every request then needs 'Authorization: Bearer <token>'")
-    p.add_argument("--max-body-mb", type=float, default=DEFAULT_MAX_BODY / 2**20,
-                   help=f"largest request body in MiB (default {DEFAULT_MAX_BODY / 2**20:g})")
+    p.add_argument("--max-body-mb", type=float, default=L.DEFAULT_MAX_BODY / 2**20,
+                   help=f"largest request body in MiB (default {L.DEFAULT_MAX_BODY / 2**20:g})")
+    p.add_argument("--image-mode", choices=("prepared", "raw"), default=L.DEFAULT_IMAGE_MODE,
+                   help="what a request's frames are unless it says 'image_mode': 'prepared' (default, as the official "
+                   "server): the official client's 224 x 224 frames, already rotated and resized; 'raw': frames as "
+                   "the LIBERO env renders them (the server rotates, JPEG round-trips, resizes)")
+    p.add_argument("--max-prompt-tokens", type=int, default=L.DEFAULT_MAX_PROMPT_TOKENS,
+                   help=f"longest prompt in tokens (default {L.DEFAULT_MAX_PROMPT_TOKENS}; at most what the "
+                   "model's positions leave)")
+    p.add_argument("--max-queue", type=int, default=L.DEFAULT_MAX_QUEUE,
+                   help=f"requests waiting for a forward before new ones get a 503 with Retry-After "
+                   f"(default {L.DEFAULT_MAX_QUEUE})")
+    p.add_argument("--request-timeout-s", type=float, default=L.DEFAULT_REQUEST_TIMEOUT_S,
+                   help=f"a request not in a forward this long after it was queued gets a 504 "
+                   f"(default {L.DEFAULT_REQUEST_TIMEOUT_S:g})")
+    p.add_argument("--max-episodes", type=int, default=L.DEFAULT_MAX_SESSIONS,
+                   help=f"episodes whose method state is held (default {L.DEFAULT_MAX_SESSIONS})")
+    p.add_argument("--state-mb", type=float, default=L.DEFAULT_STATE_BYTES / 2**20,
+                   help=f"all episodes' method state together, in MiB (default {L.DEFAULT_STATE_BYTES / 2**20:g}); "
+                   "least recently used episodes are evicted past it")
+    p.add_argument("--state-ttl-s", type=float, default=L.DEFAULT_STATE_TTL_S,
+                   help=f"an episode idle this long is forgotten (default {L.DEFAULT_STATE_TTL_S:g}); its next request "
+                   "gets a 409 unless it says reset")
+    p.add_argument("--workers", type=int, default=L.DEFAULT_WORKERS,
+                   help=f"threads that parse requests and prepare their images beside the forward "
+                   f"(default {L.DEFAULT_WORKERS})")
+    p.add_argument("--header-timeout-s", type=float, default=L.DEFAULT_HEADER_TIMEOUT_S,
+                   help=f"a connection must send its request head within this (default {L.DEFAULT_HEADER_TIMEOUT_S:g})")
+    p.add_argument("--body-timeout-s", type=float, default=L.DEFAULT_BODY_TIMEOUT_S,
+                   help=f"a request body must arrive within this, else 408 (default {L.DEFAULT_BODY_TIMEOUT_S:g})")
+    p.add_argument("--drain-s", type=float, default=L.DEFAULT_DRAIN_S,
+                   help=f"after SIGTERM, longest wait for requests in flight (default {L.DEFAULT_DRAIN_S:g})")
     p.set_defaults(func=cmd_serve)
 
 
@@ -76,14 +108,41 @@ def validate_serve_args(args: argparse.Namespace) -> Any:
         raise CliError(f"--max-body-mb {args.max_body_mb:g}: expected 0.01..1024")
     if not args.host.strip():
         raise CliError("--host: expected an address such as 127.0.0.1")
+    for name, value, low, high in (
+        ("--max-queue", args.max_queue, 1, MAX_QUEUE),
+        ("--max-episodes", args.max_episodes, 1, 10**7),
+        ("--workers", args.workers, 1, MAX_WORKERS),
+        ("--max-prompt-tokens", args.max_prompt_tokens, 1, 100_000),
+    ):
+        if not low <= value <= high:
+            raise CliError(f"{name} {value}: expected {low}..{high}")
+    for name, value, low, high in (
+        ("--request-timeout-s", args.request_timeout_s, 0.01, 86_400.0),
+        ("--state-mb", args.state_mb, 0.0, 2.0**30),
+        ("--state-ttl-s", args.state_ttl_s, 1.0, 10.0**7),
+        ("--header-timeout-s", args.header_timeout_s, 0.1, 3600.0),
+        ("--body-timeout-s", args.body_timeout_s, 0.1, 3600.0),
+        ("--drain-s", args.drain_s, 0.0, 3600.0),
+    ):
+        if not low <= value <= high:  # NaN fails too
+            raise CliError(f"{name} {value:g}: expected {low:g}..{high:g}")
     check_device(args.device)
-    token = read_token(args.token_file) if args.token_file is not None else None
+    token = read_token(args.token_file, warn=_warn) if args.token_file is not None else None
     return ServeOptions(
         checkpoint=args.checkpoint, random_model=args.random_model, method=args.method, preset=args.preset,
         options=options, suite=args.suite, device=args.device, dtype=args.dtype, unnorm_key=args.unnorm_key, host=args.host,
         port=args.port, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, token=token,
-        max_body=int(args.max_body_mb * 2**20),
+        max_body=int(args.max_body_mb * 2**20), image_mode=args.image_mode, max_prompt_tokens=args.max_prompt_tokens,
+        max_queue=args.max_queue, request_timeout_s=args.request_timeout_s, max_episodes=args.max_episodes,
+        state_bytes=int(args.state_mb * 2**20), state_ttl_s=args.state_ttl_s, workers=args.workers,
+        header_timeout_s=args.header_timeout_s, body_timeout_s=args.body_timeout_s, drain_s=args.drain_s,
     )
+
+
+def _warn(message: str) -> None:
+    import sys
+
+    print(message, file=sys.stderr, flush=True)
 
 
 def cmd_serve(args: argparse.Namespace) -> int:

@@ -102,11 +102,18 @@ class PolicyClient:
         *,
         reset: bool = False,
         unnorm_key: str | None = None,
+        image_mode: str | None = None,
     ) -> np.ndarray:
-        """The action chunk for one observation (``images``: agent view, then wrist view)."""
+        """The action chunk for one observation (``images``: agent view, then wrist view).
+
+        ``image_mode``: ``"prepared"`` (the official client's 224 x 224 frames, already
+        rotated and resized), ``"raw"`` (frames as the LIBERO env renders them), or None (the
+        server's ``--image-mode``). An episode's first request needs ``reset=True``: the server
+        refuses (409) to continue an episode whose state it does not hold.
+        """
         payload = build_payload(
             images, instruction, state, episode=episode, reset=reset, unnorm_key=unnorm_key,
-            double_encode=self.double_encode,
+            image_mode=image_mode, double_encode=self.double_encode,
         )
         _, data, headers = self._request("POST", "/act", json.dumps(payload).encode("utf-8"))
         stats = headers.get(STATS_HEADER.lower())
@@ -118,7 +125,8 @@ class RemotePolicy:
     """The evaluation's ``Policy`` interface over a :class:`PolicyClient`.
 
     Each ``reset()`` starts a new episode id; its first query carries ``"reset": true``, so
-    the server resets the method's state for that episode only.
+    the server resets the method's state for that episode only. The evaluation's frames are
+    raw env frames, so every query says ``"image_mode": "raw"``.
     """
 
     def __init__(self, client: PolicyClient, unnorm_key: str, info: Any) -> None:
@@ -138,7 +146,8 @@ class RemotePolicy:
             self.reset()
         t0 = time.perf_counter()
         chunk = self.client.act(
-            inputs.images, instruction, inputs.proprio, self.episode, reset=self._first, unnorm_key=self.unnorm_key
+            inputs.images, instruction, inputs.proprio, self.episode, reset=self._first, unnorm_key=self.unnorm_key,
+            image_mode="raw",
         )
         latency = (time.perf_counter() - t0) * 1e3
         self._first = False

@@ -13,30 +13,45 @@ How batching and per-episode state combine:
 * Two requests of the same episode never share a forward: the later one waits for the
   next batch, so an episode's state advances in arrival order.
 * Requests with different ``unnorm_key`` values share the queue but not a forward.
+* Episode state is bounded by count, by bytes and by idle time; a request for an episode
+  whose state is gone (evicted, expired, or never started here, e.g. before a restart) is
+  refused with a 409 unless it says ``reset``: state is never lost silently.
+* The queue is bounded (a full queue is the caller's 503), a request whose caller gave up
+  (hung up, or its deadline passed) before its forward is dropped, never computed.
 """
 
 from __future__ import annotations
 
 import copy
 import logging
+import math
 import threading
 import time
 import uuid
 from collections import OrderedDict
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
+import torch
 
 from team_vla.compress.base import Compressor
 from team_vla.eval.policy import LayerLengths, kept_tokens, layer_lengths, visual_tokens_in
+from team_vla.serve.limits import (
+    DEFAULT_MAX_QUEUE,
+    DEFAULT_MAX_SESSIONS,
+    DEFAULT_REQUEST_TIMEOUT_S,
+    DEFAULT_STATE_BYTES,
+    DEFAULT_STATE_TTL_S,
+)
+from team_vla.serve.prepare import Prepared
 from team_vla.serve.rows import RowwiseCompressor, is_stateless
-from team_vla.serve.wire import ActRequest, RequestError
+from team_vla.serve.wire import RequestError
 
 log = logging.getLogger("team_vla.serve")
 
-DEFAULT_MAX_SESSIONS = 4096
+_GONE_REMEMBERED = 65536  # ids whose state was dropped, remembered to say why
 
 
 @dataclass(frozen=True)
@@ -61,15 +76,68 @@ class ModelError(RuntimeError):
         self.error_id = error_id
 
 
-class Sessions:
-    """Episode id -> that episode's compressor (least recently used ids are forgotten)."""
+class EpisodeExpired(RequestError):
+    """A request continues an episode whose state the server no longer holds (409)."""
 
-    def __init__(self, template: Compressor, max_sessions: int = DEFAULT_MAX_SESSIONS) -> None:
+    def __init__(self, episode: str, why: str) -> None:
+        super().__init__("episode", f"episode state expired ({why}): send \"reset\": true to start it over",
+                         status=409)
+
+
+class QueueFull(RuntimeError):
+    """The batcher's queue is at its bound (503 with ``retry_after_s``)."""
+
+    def __init__(self, pending: int, retry_after_s: int) -> None:
+        super().__init__(f"the server is busy: {pending} requests are queued (--max-queue); retry later")
+        self.retry_after_s = retry_after_s
+
+
+class DeadlineExceeded(RuntimeError):
+    """A request's deadline passed before its forward ran (504)."""
+
+
+def held_bytes(compressor: Compressor) -> int:
+    """Bytes a compressor holds between frames: what the method reports
+    (``stats.state_bytes``), else the tensors and arrays among its attributes."""
+    reported = getattr(compressor.stats, "state_bytes", None)
+    if reported:
+        return int(sum(reported))
+    total = 0
+    for value in vars(compressor).values():
+        for item in value if isinstance(value, (list, tuple)) else (value,):
+            if isinstance(item, torch.Tensor):
+                total += item.numel() * item.element_size()
+            elif isinstance(item, np.ndarray):
+                total += item.nbytes
+    return total
+
+
+@dataclass
+class _Episode:
+    compressor: Compressor
+    last_used: float
+    nbytes: int = 0
+
+
+class Sessions:
+    """Episode id -> that episode's compressor, bounded by count, total bytes and idle time.
+
+    The least recently used episodes go first when a bound is passed; each dropped id is
+    remembered (bounded) so that its next request hears why. An id the table does not hold
+    is only started by a request with ``reset`` (for stateless methods nothing is held).
+    """
+
+    def __init__(self, template: Compressor, max_sessions: int = DEFAULT_MAX_SESSIONS,
+                 max_bytes: int = DEFAULT_STATE_BYTES, ttl_s: float = DEFAULT_STATE_TTL_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         template.reset()
         self.template = template
         self.stateless = is_stateless(template)
-        self.max_sessions = max_sessions
-        self._table: OrderedDict[str, Compressor] = OrderedDict()
+        self.max_sessions, self.max_bytes, self.ttl_s, self.clock = max_sessions, max_bytes, ttl_s, clock
+        self._table: OrderedDict[str, _Episode] = OrderedDict()
+        self._gone: OrderedDict[str, str] = OrderedDict()
+        self.evicted = 0
+        self.expired = 0
 
     def fresh(self) -> Compressor:
         if self.stateless:
@@ -79,29 +147,80 @@ class Sessions:
         return c
 
     def get(self, episode: str | None, reset: bool) -> Compressor:
-        """The compressor for this request (a new or reset one where the request asks)."""
-        if episode is None:
+        """The compressor for this request (a new one where the request says ``reset``);
+        :class:`EpisodeExpired` for an id without state and without ``reset``."""
+        if episode is None or self.stateless:
             return self.fresh()
-        c = self._table.get(episode)
-        if c is None or reset:
-            c = self.fresh()
-            self._table[episode] = c
-            while len(self._table) > self.max_sessions:
-                self._table.popitem(last=False)
+        now = self.clock()
+        self.expire(now)
+        entry = self._table.get(episode)
+        if entry is None and not reset:
+            why = self._gone.get(episode, "the server holds no state for this id: it was never started with "
+                                          "\"reset\": true here, or the server restarted")
+            raise EpisodeExpired(episode, why)
+        if entry is None or reset:
+            entry = _Episode(self.fresh(), now)
+            self._table[episode] = entry
+            self._gone.pop(episode, None)
+        entry.last_used = now
         self._table.move_to_end(episode)
-        return c
+        self._bound(keep=episode)
+        return entry.compressor
+
+    def account(self, episodes: Sequence[str | None]) -> None:
+        """After a forward: measure what these episodes now hold, then apply the byte bound."""
+        for ep in episodes:
+            entry = self._table.get(ep) if ep is not None else None
+            if entry is not None:
+                entry.nbytes = held_bytes(entry.compressor)
+        self._bound(keep=episodes[-1] if episodes else None)
+
+    def expire(self, now: float | None = None) -> None:
+        now = self.clock() if now is None else now
+        while self._table:
+            ep, entry = next(iter(self._table.items()))
+            idle = now - entry.last_used
+            if idle <= self.ttl_s:
+                break
+            self._drop(ep, f"idle for {idle:.0f} s, over the --state-ttl-s of {self.ttl_s:g} s")
+            self.expired += 1
+
+    def _bound(self, keep: str | None) -> None:
+        while len(self._table) > self.max_sessions:
+            self._drop(next(iter(self._table)), f"evicted: more than --max-episodes {self.max_sessions} episodes held")
+            self.evicted += 1
+        while self.nbytes > self.max_bytes and len(self._table) > 1:
+            ep = next(iter(self._table))
+            if ep == keep:
+                break
+            self._drop(ep, f"evicted: episodes' state over the --state-mb bound of {self.max_bytes / 2**20:g} MiB")
+            self.evicted += 1
+
+    def _drop(self, episode: str, why: str) -> None:
+        del self._table[episode]
+        self._gone[episode] = why
+        while len(self._gone) > _GONE_REMEMBERED:
+            self._gone.popitem(last=False)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(e.nbytes for e in self._table.values())
+
+    def summary(self) -> dict[str, Any]:
+        return {"episodes": len(self._table), "state_bytes": self.nbytes, "episodes_evicted": self.evicted,
+                "episodes_expired": self.expired}
 
     def __len__(self) -> int:
         return len(self._table)
 
 
 class Engine:
-    """Runs batches of validated requests through one model (from one thread at a time)."""
+    """Runs batches of prepared requests through one model (from one thread at a time)."""
 
-    def __init__(self, model: Any, default_unnorm_key: str, max_sessions: int = DEFAULT_MAX_SESSIONS) -> None:
+    def __init__(self, model: Any, default_unnorm_key: str, sessions: Sessions | None = None) -> None:
         self.model = model
         self.default_unnorm_key = model.resolve_unnorm_key(default_unnorm_key)
-        self.sessions = Sessions(model.compressor, max_sessions)
+        self.sessions = sessions if sessions is not None else Sessions(model.compressor)
 
     @property
     def num_images(self) -> int:
@@ -123,8 +242,9 @@ class Engine:
             raise RequestError("unnorm_key", f"{key!r} is not in the model's statistics; available: {self.unnorm_keys}")
         return key
 
-    def run(self, requests: Sequence[ActRequest], compressors: Sequence[Compressor]) -> list[Answer]:
+    def run(self, items: Sequence[Prepared], compressors: Sequence[Compressor]) -> list[Answer]:
         """One batched forward; every request must use the same unnorm key."""
+        requests = [p.request for p in items]
         keys = {self.resolve_key(r.unnorm_key) for r in requests}
         if len(keys) != 1:
             raise ValueError(f"one forward needs one unnorm_key, got {sorted(keys)}")
@@ -132,12 +252,9 @@ class Engine:
         shared = self.sessions.stateless or len(requests) == 1
         self.model.compressor = compressors[0] if shared else RowwiseCompressor(compressors)
         t0 = time.perf_counter()
-        actions = self.model.predict_action(
-            [list(r.images) for r in requests],
-            [r.instruction for r in requests],
-            np.stack([r.state for r in requests]),
-            unnorm_key=key,
-        )
+        inputs = self.model.processor.encode_text([r.instruction for r in requests])
+        inputs["pixel_values"] = torch.stack([p.pixel_values for p in items])
+        actions = self.model.predict_from_inputs(inputs, np.stack([r.state for r in requests]), key)
         forward_ms = (time.perf_counter() - t0) * 1e3
         answers = []
         for i in range(len(requests)):
@@ -152,20 +269,36 @@ class Engine:
 
 @dataclass
 class _Item:
-    request: ActRequest
+    prepared: Prepared
     future: Future
     arrived: float
+    deadline: float
+
+    @property
+    def request(self) -> Any:
+        return self.prepared.request
 
 
 class Batcher:
-    """Gathers concurrent requests into batched forwards on one worker thread."""
+    """Gathers concurrent requests into batched forwards on one worker thread.
 
-    def __init__(self, engine: Engine, max_batch: int = 8, max_wait_s: float = 0.005) -> None:
+    At most ``max_queue`` requests wait (:class:`QueueFull` past that). A request whose
+    future was cancelled (its client hung up) or whose deadline passed before its forward
+    is dropped without being computed.
+    """
+
+    def __init__(self, engine: Engine, max_batch: int = 8, max_wait_s: float = 0.005,
+                 max_queue: int = DEFAULT_MAX_QUEUE, timeout_s: float = DEFAULT_REQUEST_TIMEOUT_S) -> None:
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
         if max_wait_s < 0:
             raise ValueError(f"max_wait_s must be >= 0, got {max_wait_s}")
+        if max_queue < 1:
+            raise ValueError(f"max_queue must be >= 1, got {max_queue}")
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
         self.engine, self.max_batch, self.max_wait_s = engine, max_batch, max_wait_s
+        self.max_queue, self.timeout_s = max_queue, timeout_s
         self._pending: list[_Item] = []
         self._cond = threading.Condition()
         self._stopping = False
@@ -173,6 +306,9 @@ class Batcher:
         self.batches = 0
         self.answered = 0
         self.largest_batch = 0
+        self.dropped = 0  # cancelled (client gone) or past their deadline before their forward
+        self.refused = 0  # queue full
+        self._forward_s = 0.0  # running mean of a forward's wall time
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -180,7 +316,7 @@ class Batcher:
         self._thread.start()
 
     def stop(self, timeout: float | None = None) -> None:
-        """Answer everything already queued, then stop the worker."""
+        """Answer everything already queued, then stop the worker (wait at most ``timeout`` s)."""
         with self._cond:
             self._stopping = True
             self._cond.notify_all()
@@ -189,23 +325,42 @@ class Batcher:
 
     @property
     def pending(self) -> int:
+        """Requests waiting for a forward (not counting those whose client hung up)."""
         with self._cond:
-            return len(self._pending)
+            return sum(not i.future.cancelled() for i in self._pending)
 
-    def submit(self, request: ActRequest) -> Future:
-        """Queue a validated request; the future resolves to its :class:`Answer`."""
-        self.engine.resolve_key(request.unnorm_key)  # a bad key is the client's error, not a batch's
+    def _purge(self) -> None:
+        """Forget queued requests whose client hung up (their futures were cancelled)."""
+        live = [i for i in self._pending if not i.future.cancelled()]
+        self.dropped += len(self._pending) - len(live)
+        self._pending = live
+
+    def submit(self, prepared: Prepared) -> Future:
+        """Queue a prepared request; the future resolves to its :class:`Answer`."""
+        self.engine.resolve_key(prepared.request.unnorm_key)  # a bad key is the client's error, not a batch's
         fut: Future = Future()
+        now = time.monotonic()
         with self._cond:
             if self._stopping:
                 raise RuntimeError("the server is shutting down")
-            self._pending.append(_Item(request, fut, time.monotonic()))
+            self._purge()
+            if len(self._pending) >= self.max_queue:
+                self.refused += 1
+                raise QueueFull(len(self._pending), self.retry_after_s(len(self._pending)))
+            self._pending.append(_Item(prepared, fut, now, now + self.timeout_s))
             self._cond.notify_all()
         return fut
+
+    def retry_after_s(self, pending: int) -> int:
+        """Seconds until a queue of ``pending`` requests has likely been served (at least 1)."""
+        return max(1, math.ceil((pending / self.max_batch + 1) * self._forward_s))
 
     # ------------------------------------------------------------------ worker
     def _take(self) -> list[_Item]:
         """The next batch: oldest first, one request per episode, one unnorm key."""
+        self._purge()
+        if not self._pending:
+            return []
         first = self._pending[0]
         key = self.engine.resolve_key(first.request.unnorm_key)
         batch, episodes, rest = [], set(), []
@@ -224,25 +379,49 @@ class Batcher:
     def _loop(self) -> None:
         while True:
             with self._cond:
-                while not self._pending and not self._stopping:
+                while True:
+                    self._purge()
+                    if self._pending or self._stopping:
+                        break
                     self._cond.wait()
                 if not self._pending:
                     return  # stopping and drained
-                deadline = self._pending[0].arrived + self.max_wait_s
                 while len(self._pending) < self.max_batch and not self._stopping:
-                    left = deadline - time.monotonic()
+                    self._purge()  # the window runs from the oldest request still wanted
+                    if not self._pending:
+                        break
+                    left = self._pending[0].arrived + self.max_wait_s - time.monotonic()
                     if left <= 0:
                         break
                     self._cond.wait(left)
                 batch = self._take()
-            self._run(batch)
+            if batch:
+                self._run(batch)
+
+    def _live(self, batch: list[_Item]) -> list[_Item]:
+        """The items still worth a forward: not cancelled, not past their deadline, and (for
+        stateful methods) with episode state to continue; the others are answered here."""
+        now = time.monotonic()
+        live = []
+        for item in batch:
+            if not item.future.set_running_or_notify_cancel():
+                self.dropped += 1
+                continue
+            if now > item.deadline:
+                self.dropped += 1
+                item.future.set_exception(DeadlineExceeded(
+                    f"the request waited {now - item.arrived:.1f} s, past its deadline of {self.timeout_s:g} s "
+                    "(--request-timeout-s), before its forward"))
+                continue
+            live.append(item)
+        return live
 
     def _run(self, batch: list[_Item]) -> None:
-        live = [item for item in batch if item.future.set_running_or_notify_cancel()]
+        live = self._live(batch)
         if not live:
             return
         try:
-            answers = self._forward(live)
+            answers, live = self._forward(live)
         except Exception:
             if len(live) > 1:  # one poisoned sample must not fail the others: retry one by one
                 for item in live:
@@ -252,30 +431,53 @@ class Batcher:
             return
         for item, answer in zip(live, answers):
             item.future.set_result(answer)
-        self._count(len(live))
+        if live:
+            self._count(len(live), answers[0].forward_ms)
 
     def _run_alone(self, item: _Item) -> None:
         try:
-            (answer,) = self._forward([item])
+            answers, live = self._forward([item])
         except Exception:
             self._fail(item)
             return
-        item.future.set_result(answer)
-        self._count(1)
+        if live:
+            item.future.set_result(answers[0])
+            self._count(1, answers[0].forward_ms)
 
-    def _forward(self, items: list[_Item]) -> list[Answer]:
+    def _forward(self, items: list[_Item]) -> tuple[list[Answer], list[_Item]]:
+        """The forward of the items whose episode state exists (the others get their 409)."""
         sessions = self.engine.sessions
-        compressors = [sessions.get(i.request.episode, i.request.reset) for i in items]
+        compressors, live = [], []
+        for item in items:
+            if item.future.done():  # answered (a 409) by an earlier try of this batch
+                continue
+            try:
+                compressors.append(sessions.get(item.request.episode, item.request.reset))
+            except RequestError as err:
+                item.future.set_exception(err)
+                continue
+            live.append(item)
+        if not live:
+            return [], []
         if not sessions.stateless and len({id(c) for c in compressors}) != len(compressors):
             raise RuntimeError("two rows of one batch share an episode's state")  # _take prevents this
-        return self.engine.run([i.request for i in items], compressors)
+        answers = self.engine.run([i.prepared for i in live], compressors)
+        sessions.account([i.request.episode for i in live])
+        return answers, live
 
     def _fail(self, item: _Item) -> None:
         error_id = uuid.uuid4().hex[:12]
         log.exception("model error %s on a request (episode=%r)", error_id, item.request.episode)
         item.future.set_exception(ModelError(error_id))
 
-    def _count(self, n: int) -> None:
+    def _count(self, n: int, forward_ms: float) -> None:
         self.batches += 1
         self.answered += n
         self.largest_batch = max(self.largest_batch, n)
+        self._forward_s += (forward_ms / 1e3 - self._forward_s) * (0.2 if self.batches > 1 else 1.0)
+
+    def summary(self) -> dict[str, Any]:
+        """Traffic figures for an authenticated ``/health``."""
+        return {"pending": self.pending, "batches": self.batches, "answered": self.answered,
+                "largest_batch": self.largest_batch, "dropped": self.dropped, "refused_queue_full": self.refused,
+                "max_queue": self.max_queue, **self.engine.sessions.summary()}

@@ -1,25 +1,45 @@
 """Load the policy, build the app, run uvicorn on a socket we bind ourselves.
 
 Binding the socket here (not in uvicorn) lets ``--port 0`` pick a free port and print it
-before serving starts. uvicorn handles SIGTERM/SIGINT: it stops accepting connections,
-answers the requests in flight, then the app's lifespan stops the batcher (which first
-answers everything already queued).
+before serving starts; it is a TCP socket with ``TCP_NODELAY``, so an answer written in two
+pieces (headers, body) is not held back by Nagle's algorithm against the client's delayed
+ACK (44 ms on every reused connection otherwise). uvicorn handles SIGTERM/SIGINT: it stops
+accepting connections, answers the requests in flight for at most ``--drain-s`` seconds,
+then the app's lifespan stops the batcher (which first answers everything already queued);
+a second signal exits at once. A connection must deliver its request headers within
+``--header-timeout-s`` of opening (or of starting a new request); bodies are bounded by
+``--body-timeout-s`` in the app.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import socket
+import stat
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from team_vla.serve.wire import DEFAULT_MAX_BODY
+from team_vla.serve.limits import (
+    DEFAULT_BODY_TIMEOUT_S,
+    DEFAULT_DRAIN_S,
+    DEFAULT_HEADER_TIMEOUT_S,
+    DEFAULT_IMAGE_MODE,
+    DEFAULT_MAX_BODY,
+    DEFAULT_MAX_PROMPT_TOKENS,
+    DEFAULT_MAX_QUEUE,
+    DEFAULT_MAX_SESSIONS,
+    DEFAULT_REQUEST_TIMEOUT_S,
+    DEFAULT_STATE_BYTES,
+    DEFAULT_STATE_TTL_S,
+    DEFAULT_WORKERS,
+)
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
-GRACEFUL_SHUTDOWN_S = 120  # longest wait for in-flight requests after SIGTERM
+log = logging.getLogger("team_vla.serve")
 
 
 @dataclass(frozen=True)
@@ -41,6 +61,17 @@ class ServeOptions:
     max_wait_ms: float = 5.0
     token: str | None = None
     max_body: int = DEFAULT_MAX_BODY
+    image_mode: str = DEFAULT_IMAGE_MODE
+    max_prompt_tokens: int = DEFAULT_MAX_PROMPT_TOKENS
+    max_queue: int = DEFAULT_MAX_QUEUE
+    request_timeout_s: float = DEFAULT_REQUEST_TIMEOUT_S
+    max_episodes: int = DEFAULT_MAX_SESSIONS
+    state_bytes: int = DEFAULT_STATE_BYTES
+    state_ttl_s: float = DEFAULT_STATE_TTL_S
+    workers: int = DEFAULT_WORKERS
+    header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S
+    body_timeout_s: float = DEFAULT_BODY_TIMEOUT_S
+    drain_s: float = DEFAULT_DRAIN_S
 
 
 def load_policy(opts: ServeOptions) -> Any:
@@ -81,6 +112,10 @@ def server_info(policy: Any, engine: Any, opts: ServeOptions) -> dict[str, Any]:
         "action_dim": int(cfg.action_dim),
         "max_batch": opts.max_batch,
         "max_wait_ms": opts.max_wait_ms,
+        "max_queue": opts.max_queue,
+        "request_timeout_s": opts.request_timeout_s,
+        "state": {"max_episodes": opts.max_episodes, "max_bytes": opts.state_bytes, "ttl_s": opts.state_ttl_s,
+                  "stateless": engine.sessions.stateless},
         "auth": opts.token is not None,
     }
 
@@ -90,10 +125,15 @@ def _ignore(signum: int, frame: Any) -> None:
 
 
 def bind(host: str, port: int) -> socket.socket:
-    """A listening TCP socket on ``host:port`` (``port`` 0: a free one)."""
+    """A listening TCP socket on ``host:port`` (``port`` 0: a free one), ``TCP_NODELAY`` set.
+
+    ``proto=IPPROTO_TCP`` matters: asyncio sets ``TCP_NODELAY`` on accepted sockets only
+    when their ``proto`` says TCP (an accepted socket inherits the listener's).
+    """
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     try:
         sock.bind((host, port))
     except OSError as e:
@@ -104,18 +144,89 @@ def bind(host: str, port: int) -> socket.socket:
     return sock
 
 
+def timed_protocol(header_timeout_s: float) -> type:
+    """uvicorn's h11 protocol with a header deadline: a connection that has not sent a whole
+    request head within ``header_timeout_s`` of opening (or of its previous answer being
+    complete and it starting to send again) is closed. uvicorn itself only times out idle
+    keep-alive connections, so a silent or slow-loris socket would be held forever."""
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class TimedH11Protocol(H11Protocol):
+        def connection_made(self, transport: Any) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            self._head_timer: Any = None
+            self._arm()
+
+        def _arm(self) -> None:
+            if self._head_timer is None:
+                self._head_timer = self.loop.call_later(header_timeout_s, self._head_timed_out)
+
+        def _disarm(self) -> None:
+            if self._head_timer is not None:
+                self._head_timer.cancel()
+                self._head_timer = None
+
+        def _in_request(self) -> bool:
+            return self.cycle is not None and not self.cycle.response_complete
+
+        def data_received(self, data: bytes) -> None:
+            if not self._in_request():
+                self._arm()
+            super().data_received(data)
+            if self._in_request():
+                self._disarm()
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            self._disarm()  # idle from here on: uvicorn's keep-alive timeout applies
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._disarm()
+            super().connection_lost(exc)
+
+        def _head_timed_out(self) -> None:
+            self._head_timer = None
+            if not self._in_request() and not self.transport.is_closing():
+                log.info("closed a connection that sent no complete request head within %g s", header_timeout_s)
+                self.transport.close()
+
+    return TimedH11Protocol
+
+
+def _server_class() -> type:
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        """uvicorn's server, but a second SIGTERM/SIGINT during the drain exits at once."""
+
+        def handle_exit(self, sig: int, frame: Any) -> None:
+            if self.should_exit:
+                print("team-vla serve: second signal: exiting now, without waiting for requests in flight",
+                      file=sys.stderr, flush=True)
+                os._exit(1)
+            super().handle_exit(sig, frame)
+
+    return Server
+
+
 def serve(opts: ServeOptions, log: Any = None) -> int:
     """Load the model, then serve until SIGTERM/SIGINT; returns the exit status."""
     import uvicorn
 
     from team_vla.serve.app import create_app
-    from team_vla.serve.engine import Batcher, Engine
+    from team_vla.serve.engine import Batcher, Engine, Sessions
+    from team_vla.serve.prepare import Preparer
 
     say = log or (lambda m: print(m, file=sys.stderr, flush=True))
     policy = load_policy(opts)
-    engine = Engine(policy.model, opts.unnorm_key or policy.unnorm_key)
-    batcher = Batcher(engine, max_batch=opts.max_batch, max_wait_s=opts.max_wait_ms / 1e3)
-    app = create_app(batcher, server_info(policy, engine, opts), token=opts.token, max_body=opts.max_body)
+    sessions = Sessions(policy.model.compressor, opts.max_episodes, opts.state_bytes, opts.state_ttl_s)
+    engine = Engine(policy.model, opts.unnorm_key or policy.unnorm_key, sessions)
+    preparer = Preparer(policy.model, opts.image_mode, opts.max_prompt_tokens)
+    batcher = Batcher(engine, max_batch=opts.max_batch, max_wait_s=opts.max_wait_ms / 1e3, max_queue=opts.max_queue,
+                      timeout_s=opts.request_timeout_s)
+    info = {**server_info(policy, engine, opts), **preparer.describe()}
+    app = create_app(batcher, info, preparer, token=opts.token, max_body=opts.max_body,
+                     body_timeout_s=opts.body_timeout_s, workers=opts.workers, drain_s=opts.drain_s)
     sock = bind(opts.host, opts.port)
     host, port = sock.getsockname()[:2]
     shown = f"[{host}]" if ":" in host else host
@@ -123,15 +234,16 @@ def serve(opts: ServeOptions, log: Any = None) -> int:
         say(f"warning: serving on {opts.host} without --token-file: anyone who reaches this port can drive the robot")
     say(
         f"team-vla serve: {policy.info.model_id}, method {policy.info.method}, {policy.info.dtype} on "
-        f"{policy.info.device}, max batch {opts.max_batch}, max wait {opts.max_wait_ms:g} ms"
-        f"{', token required' if opts.token else ''}"
+        f"{policy.info.device}, max batch {opts.max_batch}, max wait {opts.max_wait_ms:g} ms, "
+        f"image mode {opts.image_mode}{', token required' if opts.token else ''}"
     )
     print(f"team-vla serve: listening on http://{shown}:{port}", flush=True)
     config = uvicorn.Config(
-        app, log_level="warning", access_log=False, timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, lifespan="on"
+        app, log_level="warning", access_log=False, timeout_graceful_shutdown=opts.drain_s, lifespan="on",
+        http=timed_protocol(opts.header_timeout_s),
     )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    server = uvicorn.Server(config)
+    server = _server_class()(config)
     # uvicorn re-raises the signal it shut down for; after a graceful stop that is our
     # normal exit, so the handlers it restores (and re-raises into) are no-ops.
     previous = {sig: signal.signal(sig, _ignore) for sig in (signal.SIGTERM, signal.SIGINT)}
@@ -145,15 +257,29 @@ def serve(opts: ServeOptions, log: Any = None) -> int:
     return 0
 
 
-def read_token(path: str | Path) -> str:
-    """The bearer token in ``path`` (surrounding whitespace removed); ValueError if none."""
+def read_token(path: str | Path, warn: Any = None) -> str:
+    """The bearer token in ``path`` (surrounding whitespace removed); ValueError if none.
+
+    The token must be printable ASCII: HTTP headers carry Latin-1 and clients send UTF-8,
+    so any other character would never match. ``warn`` (if given) hears when the file is
+    readable by group or others.
+    """
     p = Path(path).expanduser()
     if not p.is_file():
         raise FileNotFoundError(f"--token-file {p}: file not found")
-    token = p.read_text(encoding="utf-8").strip()
+    try:
+        token = p.read_bytes().decode("ascii").strip()
+    except UnicodeDecodeError as e:
+        raise ValueError(f"--token-file {p}: the token must be printable ASCII (byte {e.start} is not): "
+                         "a client's header would never match it") from e
     if not token or any(c.isspace() for c in token):
         raise ValueError(f"--token-file {p}: expected one token without spaces, got {'nothing' if not token else 'spaces'}")
+    if not token.isprintable():
+        raise ValueError(f"--token-file {p}: the token must be printable ASCII (it holds control characters)")
     if len(token) < 16:
         raise ValueError(f"--token-file {p}: the token has {len(token)} characters; use at least 16")
+    mode = p.stat().st_mode
+    if warn is not None and mode & (stat.S_IRGRP | stat.S_IROTH):
+        warn(f"warning: --token-file {p} is readable by {'others' if mode & stat.S_IROTH else 'its group'} "
+             f"(mode {stat.filemode(mode)}): chmod 600 it")
     return token
-

@@ -15,7 +15,9 @@ Facts taken from the official server and the ``json-numpy`` library (our own cod
   JSON text is sent back as one JSON string.
 
 Extensions (ignored by the official client, which never sends them): ``episode`` (a str
-or int id), ``reset`` (bool) and ``unnorm_key`` (str). Every violation is a
+or int id), ``reset`` (bool), ``unnorm_key`` (str) and ``image_mode`` (``"prepared"``: the
+official client's 224 x 224 frames, already rotated and resized; ``"raw"``: frames as the
+LIBERO env renders them). Every violation is a
 :class:`RequestError` naming the field, turned into a 4xx by the app.
 """
 
@@ -37,7 +39,14 @@ IMAGE_KEYS = ("full_image", "wrist_image")
 MAX_EPISODE_ID = 128
 MAX_INSTRUCTION = 2048
 MAX_SIDE = 4096  # pixels per image side
-DEFAULT_MAX_BODY = 16 * 2**20  # bytes; two 256 x 256 frames encode to ~0.35 MB
+MAX_INT_DIGITS = 40  # a JSON integer longer than this is refused (Python's int() limit is 4300)
+#: a body whose arrays are nested JSON lists (not json-numpy) may be at most this big: such
+#: text costs ~20x more to parse than its base64 (a 13.8 MiB one took 6 s)
+MAX_LIST_BODY = 4 * 2**20
+_LIST_BRACKETS = 4096  # more '[' than this: the body carries nested-list arrays
+IMAGE_MODES = ("prepared", "raw")
+#: our keys beside the official payload's
+EXTENSION_KEYS = ("episode", "reset", "unnorm_key", "image_mode")
 #: dtypes an encoded array may carry (numbers and bools only: no objects, no strings)
 _ALLOWED_KINDS = frozenset("biuf")
 
@@ -79,7 +88,10 @@ def _decode_array(obj: dict[str, Any], field: str, key: str) -> np.ndarray:
     expected = math.prod(shape) * dtype.itemsize
     if len(raw) != expected:
         raise RequestError(field, f"array data holds {len(raw)} bytes, shape {shape} of {dtype_text} needs {expected}")
-    return np.frombuffer(raw, dtype=dtype).reshape(shape)
+    try:
+        return np.frombuffer(raw, dtype=dtype).reshape(shape)
+    except ValueError as e:  # e.g. [0, 2**62]: zero bytes, but no such array
+        raise RequestError(field, f"shape {shape} is not a possible array ({e})") from e
 
 
 def decode_arrays(value: Any, field: str = "body") -> tuple[Any, str | None]:
@@ -106,6 +118,34 @@ def decode_arrays(value: Any, field: str = "body") -> tuple[Any, str | None]:
 
 
 # ---------------------------------------------------------------------- requests
+class _LongInt:
+    """A JSON integer of more than :data:`MAX_INT_DIGITS` digits, kept as its length only, so
+    the field that holds it can refuse it by name (``int()`` of 5,000 digits raises)."""
+
+    def __init__(self, digits: str) -> None:
+        self.digits = len(digits.lstrip("-"))
+
+    def __repr__(self) -> str:
+        return f"<an integer of {self.digits} digits>"
+
+
+def _parse_int(text: str) -> int | _LongInt:
+    return int(text) if len(text) <= MAX_INT_DIGITS else _LongInt(text)
+
+
+def _loads(text: str | bytes) -> Any:
+    return json.loads(text, parse_int=_parse_int)
+
+
+def _text(value: str, field: str) -> str:
+    """``value`` if it is valid Unicode (a lone surrogate such as ``"\\ud800"`` is not)."""
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError as e:
+        raise RequestError(field, f"not valid Unicode text (character {e.start} is a lone surrogate)") from e
+    return value
+
+
 @dataclass(frozen=True)
 class ActRequest:
     """One validated ``/act`` request."""
@@ -118,6 +158,7 @@ class ActRequest:
     unnorm_key: str | None = None
     double_encoded: bool = False
     array_key: str = NUMPY_KEY  # answer with the key the client used
+    image_mode: str | None = None  # None: the server's default mode
 
 
 def _image(value: Any, field: str) -> np.ndarray:
@@ -128,8 +169,8 @@ def _image(value: Any, field: str) -> np.ndarray:
         if arr.dtype != np.uint8:
             raise RequestError(field, f"dtype must be uint8 (raw 0..255 pixels), got {arr.dtype}")
     elif isinstance(value, list):
-        try:
-            arr = np.asarray(value)
+        try:  # row by row: a long conversion would hold the GIL (and so the event loop) throughout
+            arr = np.stack([np.asarray(row) for row in value]) if value else np.asarray(value)
         except ValueError as e:
             raise RequestError(field, "nested lists must form a rectangular H x W x 3 array") from e
         if arr.dtype.kind not in "iu" or (arr.size and (arr.min() < 0 or arr.max() > 255)):
@@ -158,16 +199,35 @@ def _state(value: Any, dim: int) -> np.ndarray:
         raise RequestError(field, f"expected {dim} numbers (encoded array or list), got {type(value).__name__}")
     arr = arr.reshape(-1) if arr.ndim == 2 and arr.shape[0] == 1 else arr
     if arr.shape != (dim,):
-        raise RequestError(field, f"shape must be ({dim},), got {tuple(arr.shape)}")
+        raise RequestError(field, f"shape must be ({dim},), got {tuple(arr.shape)}: the served model takes a "
+                                  f"{dim}-dim state" + (" (LIBERO: eef position 3, axis-angle 3, gripper qpos 2)" if dim == 8 else ""))
     if not np.all(np.isfinite(arr)):
         raise RequestError(field, f"values must be finite, got {arr.tolist()}")
     return arr
 
 
+def _check_layout(payload: dict[str, Any], num_images: int, proprio_dim: int) -> None:
+    """Camera keys this model does not take (ALOHA's ``left_wrist_image``, ...) are a 422 naming
+    what it takes: the official server would feed every key holding "wrist" to the model."""
+    taken = IMAGE_KEYS[:num_images]
+    for key in payload:
+        if key not in taken and key not in EXTENSION_KEYS and ("image" in key or "wrist" in key):
+            raise RequestError(key, f"this server's model takes {num_images} camera view(s), "
+                                    f"{' and '.join(taken)}, and a {proprio_dim}-dim state; it has no {key!r} "
+                                    "(a payload of another robot layout, e.g. ALOHA's, needs a model trained on it)")
+
+
+def _check_list_body(body: bytes) -> None:
+    if len(body) > MAX_LIST_BODY and body.count(b"[", 0, len(body)) > _LIST_BRACKETS:
+        raise RequestError("body", f"{len(body)} bytes of nested-list arrays: such bodies are limited to "
+                                   f"{MAX_LIST_BODY} bytes; send the arrays json-numpy encoded", status=413)
+
+
 def parse_request(body: bytes, *, num_images: int, proprio_dim: int) -> ActRequest:
     """Parse and validate one ``/act`` body (either encoding). Raises :class:`RequestError`."""
+    _check_list_body(body)
     try:
-        payload = json.loads(body)
+        payload = _loads(body)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise RequestError("body", f"malformed JSON ({e})", status=400) from e
     except RecursionError as e:
@@ -182,14 +242,18 @@ def parse_request(body: bytes, *, num_images: int, proprio_dim: int) -> ActReque
         inner = payload[ENCODED_KEY]
         if not isinstance(inner, str):
             raise RequestError(ENCODED_KEY, f"expected the payload as a JSON string, got {type(inner).__name__}")
+        _check_list_body(_text(inner, ENCODED_KEY).encode("utf-8"))
         try:
-            payload = json.loads(inner)
+            payload = _loads(inner)
         except json.JSONDecodeError as e:
             raise RequestError(ENCODED_KEY, f"malformed JSON inside 'encoded' ({e})", status=400) from e
         except RecursionError as e:
             raise RequestError(ENCODED_KEY, "JSON nested too deeply", status=400) from e
         if not isinstance(payload, dict):
             raise RequestError(ENCODED_KEY, f"expected a JSON object inside, got {type(payload).__name__}")
+    for key in payload:
+        _text(key, "body")
+    _check_layout(payload, num_images, proprio_dim)
     try:
         payload, array_key = decode_arrays(payload)
     except RecursionError as e:
@@ -199,14 +263,16 @@ def parse_request(body: bytes, *, num_images: int, proprio_dim: int) -> ActReque
     if not isinstance(instruction, str) or not instruction.strip():
         got = "missing" if instruction is None else f"got {type(instruction).__name__} {instruction!r}"[:80]
         raise RequestError("instruction", f"expected a non-empty task text (str); {got}")
-    if len(instruction) > MAX_INSTRUCTION:
+    if len(_text(instruction, "instruction")) > MAX_INSTRUCTION:
         raise RequestError("instruction", f"at most {MAX_INSTRUCTION} characters, got {len(instruction)}")
     state = _state(payload.get("state"), proprio_dim)
     episode = payload.get("episode")
     if episode is not None:
+        if isinstance(episode, _LongInt):
+            raise RequestError("episode", f"an integer of {episode.digits} digits; an id has 1..{MAX_EPISODE_ID} characters")
         if isinstance(episode, bool) or not isinstance(episode, (str, int)):
             raise RequestError("episode", f"expected a str or int id, got {type(episode).__name__}")
-        episode = str(episode)
+        episode = _text(str(episode), "episode")
         if not 1 <= len(episode) <= MAX_EPISODE_ID:
             raise RequestError("episode", f"id must have 1..{MAX_EPISODE_ID} characters, got {len(episode)}")
     reset = payload.get("reset", False)
@@ -215,7 +281,12 @@ def parse_request(body: bytes, *, num_images: int, proprio_dim: int) -> ActReque
     unnorm_key = payload.get("unnorm_key")
     if unnorm_key is not None and not isinstance(unnorm_key, str):
         raise RequestError("unnorm_key", f"expected a str, got {type(unnorm_key).__name__}")
-    return ActRequest(images, state, instruction, episode, reset, unnorm_key, double, array_key or NUMPY_KEY)
+    if unnorm_key is not None:
+        _text(unnorm_key, "unnorm_key")
+    image_mode = payload.get("image_mode")
+    if image_mode is not None and image_mode not in IMAGE_MODES:
+        raise RequestError("image_mode", f"expected one of {list(IMAGE_MODES)}, got {image_mode!r}"[:160])
+    return ActRequest(images, state, instruction, episode, reset, unnorm_key, double, array_key or NUMPY_KEY, image_mode)
 
 
 # ---------------------------------------------------------------------- requests (client side)
@@ -227,6 +298,7 @@ def build_payload(
     episode: str | None = None,
     reset: bool = False,
     unnorm_key: str | None = None,
+    image_mode: str | None = None,
     double_encode: bool = False,
 ) -> dict[str, Any]:
     """The JSON object a client posts (arrays json-numpy encoded; optionally double-encoded)."""
@@ -242,6 +314,8 @@ def build_payload(
         payload["reset"] = True
     if unnorm_key is not None:
         payload["unnorm_key"] = unnorm_key
+    if image_mode is not None:
+        payload["image_mode"] = image_mode
     if double_encode:
         return {ENCODED_KEY: json.dumps(payload)}
     return payload

@@ -41,6 +41,8 @@ __all__ = [
     "center_crop_resize",
     "normalize_for_towers",
     "libero_pipeline",
+    "official_client_frame",
+    "official_server_frame",
     "frames_from_pixel_values",
 ]
 
@@ -266,18 +268,30 @@ def normalize_for_towers(
     return torch.cat(outs, dim=0).contiguous()
 
 
+def official_client_frame(raw_env_frame: np.ndarray, size: int = IMAGE_SIZE) -> np.ndarray:
+    """What the official LIBERO client sends a policy server: the raw frame rotated 180 degrees,
+    JPEG q95 round trip, antialiased Lanczos-3 resize to ``size`` (its ``prepare_observation``:
+    ``get_libero_image`` + ``resize_image_for_policy``). No centre crop: the server does that."""
+    return resize_lanczos3_antialias(jpeg_roundtrip(rotate_180(raw_env_frame)), size)
+
+
+def official_server_frame(prepared: np.ndarray, size: int = IMAGE_SIZE, center_crop: bool = True,
+                          name: str = "frame") -> np.ndarray:
+    """What the official server makes of a prepared ``size`` x ``size`` frame: (by default) the
+    90 %-area centre crop, nothing else (its ``prepare_images_for_vla`` resizes only frames of
+    another size; we refuse those instead, see ``team-vla serve``'s image modes)."""
+    frame = check_frame(prepared, name=name, size=size)
+    return center_crop_resize(frame, CROP_AREA, size) if center_crop else frame
+
+
 def libero_pipeline(raw_env_frame: np.ndarray, size: int = IMAGE_SIZE, center_crop: bool = True) -> np.ndarray:
     """Raw LIBERO camera frame -> the uint8 ``size`` x ``size`` x 3 image the policy sees.
 
     Rotate 180 degrees, JPEG q95 round trip, antialiased Lanczos-3 resize, then (by default,
-    as the official LIBERO eval does) the 90 %-area centre crop.
+    as the official LIBERO eval does) the 90 %-area centre crop: the official client's
+    preparation followed by the official server's.
     """
-    frame = rotate_180(raw_env_frame)
-    frame = jpeg_roundtrip(frame)
-    frame = resize_lanczos3_antialias(frame, size)
-    if center_crop:
-        frame = center_crop_resize(frame, CROP_AREA, size)
-    return frame
+    return official_server_frame(official_client_frame(raw_env_frame, size), size, center_crop)
 
 
 def frames_from_pixel_values(pixel_values: torch.Tensor, norms: tuple[TowerNorm, ...] = TOWER_NORMS) -> torch.Tensor:

@@ -360,18 +360,24 @@ class OpenVLAOFT(CompressorHost, nn.Module):
                 f"proprio must have shape ({self.config.proprio_dim},) or ({len(instructions)}, "
                 f"{self.config.proprio_dim}), got {np.asarray(proprio).shape}"
             )
-        proc = self.processor(batch_images, instructions)
-        prop = torch.from_numpy(self.normalize_proprio(raw, key)).to(torch.float32)
+        actions = self.predict_from_inputs(self.processor(batch_images, instructions), raw, key)
+        return actions[0] if single else actions
+
+    def predict_from_inputs(self, inputs: dict[str, Tensor], proprio: np.ndarray, unnorm_key: str | None = None) -> np.ndarray:
+        """(B, chunk, action_dim) un-normalised actions from the processor's outputs and the raw
+        (B, proprio_dim) state: the second half of :meth:`predict_action`, for callers that run
+        the processor themselves (the server prepares each request's pixels as it arrives)."""
+        key = self.resolve_unnorm_key(unnorm_key)
+        prop = torch.from_numpy(self.normalize_proprio(np.asarray(proprio, dtype=np.float64), key)).to(torch.float32)
         out = self.forward_tokens(
-            proc["input_ids"],
-            proc["pixel_values"],
+            inputs["input_ids"],
+            inputs["pixel_values"],
             prop,
-            attention_mask=proc.get("attention_mask"),
-            instruction_mask=proc.get("instruction_mask"),
+            attention_mask=inputs.get("attention_mask"),
+            instruction_mask=inputs.get("instruction_mask"),
         )
         normalized = out.normalized_actions.float().cpu().numpy()
-        actions = self.unnormalize_actions(normalized, key)
-        return actions[0] if single else actions
+        return self.unnormalize_actions(normalized, key)
 
 
 def _recipe_name(full_name: str) -> str:

@@ -34,7 +34,15 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 import torch
 
-from .image import IMAGE_SIZE, TOWER_NORMS, TowerNorm, check_frame, libero_pipeline, normalize_for_towers
+from .image import (
+    IMAGE_SIZE,
+    TOWER_NORMS,
+    TowerNorm,
+    check_frame,
+    libero_pipeline,
+    normalize_for_towers,
+    official_server_frame,
+)
 from .preprocessor_config import FILE_NAME as PREPROCESSOR_CONFIG
 from .preprocessor_config import read_tower_norms
 
@@ -334,11 +342,13 @@ class OFTProcessor:
         return {"input_ids": input_ids, "attention_mask": attention_mask, "instruction_mask": instruction_mask}
 
     # ------------------------------------------------------------------ images
-    def encode_images(self, images: Sequence[Sequence[np.ndarray]]) -> torch.Tensor:
+    def encode_images(self, images: Sequence[Sequence[np.ndarray]], prepared: bool = False) -> torch.Tensor:
         """(B, 6 * V, S, S) float32 pixel values from raw env frames (batch of view lists).
 
         Each frame goes through :func:`.image.libero_pipeline` (rotation included) and
         :func:`.image.normalize_for_towers`; views keep their order (agent view, then wrist).
+        ``prepared=True``: the frames are what the official client sends (already rotated and
+        resized to S x S): only the official server's steps run (:func:`.image.official_server_frame`).
         """
         if not isinstance(images, (list, tuple)) or len(images) == 0:
             raise ValueError(f"images must be a non-empty list (batch) of lists of frames, got {type(images).__name__}")
@@ -363,7 +373,10 @@ class OFTProcessor:
             chans = []
             for v, frame in enumerate(sample):
                 frame = check_frame(frame, name=f"images[{b}][{v}]")
-                processed = libero_pipeline(frame, self.image_size, center_crop=self.center_crop)
+                if prepared:
+                    processed = official_server_frame(frame, self.image_size, self.center_crop, name=f"images[{b}][{v}]")
+                else:
+                    processed = libero_pipeline(frame, self.image_size, center_crop=self.center_crop)
                 chans.append(normalize_for_towers(processed, size=self.image_size, norms=self.tower_norms))
             per_sample.append(torch.cat(chans, dim=0))
         return torch.stack(per_sample, dim=0)

@@ -1,0 +1,104 @@
+"""One ``/act`` body -> a validated request with its pixel values and prompt length.
+
+This is the per-request work that does not need the model's forward: JSON parsing, array
+decoding, the image pipeline and tokenization. The app runs it on a worker pool, off the
+event loop (one large body must not freeze other clients) and beside the batcher's forward
+(so a batch's images are ready when it runs, instead of being prepared one by one inside it).
+
+Image modes (``image_mode`` per request, ``--image-mode`` for the default):
+
+* ``prepared`` (default, the official server's semantics): the frame is what the official
+  client's ``prepare_observation`` sends, already rotated by 180 degrees, JPEG round-tripped
+  and resized to 224 x 224; only the centre crop and normalisation run here, as in the
+  official server. A frame of another size is refused (it is not what that client sends).
+* ``raw``: the frame as the LIBERO env renders it; the whole LIBERO pipeline runs (rotate,
+  JPEG, resize, crop), exactly as ``OpenVLAOFT.predict_action`` takes frames. A frame that is
+  already 224 x 224 is refused (that is a prepared frame: it would be rotated twice).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from team_vla.serve.limits import DEFAULT_IMAGE_MODE, DEFAULT_MAX_PROMPT_TOKENS
+from team_vla.serve.wire import IMAGE_KEYS, IMAGE_MODES, ActRequest, RequestError, parse_request
+
+_PATCH = 14  # both towers' patch size
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """A validated request, ready for a forward."""
+
+    request: ActRequest
+    pixel_values: torch.Tensor  # (6 * V, S, S) float32, as the processor makes them
+    prompt_tokens: int
+    image_mode: str
+
+
+def prompt_token_room(config: Any) -> int:
+    """Prompt tokens (after BOS) that fit the model's positions beside the visual, proprio,
+    action and stop tokens."""
+    side = int(config.image_sizes[0]) // _PATCH
+    fixed = 1 + int(config.num_images) * side * side + 1 + int(config.num_readout) + 1
+    return int(config.text.max_position_embeddings) - fixed
+
+
+class Preparer:
+    """Turns a body into a :class:`Prepared` for one model (thread-safe: no shared state)."""
+
+    def __init__(self, model: Any, image_mode: str = DEFAULT_IMAGE_MODE,
+                 max_prompt_tokens: int = DEFAULT_MAX_PROMPT_TOKENS) -> None:
+        if image_mode not in IMAGE_MODES:
+            raise ValueError(f"image_mode must be one of {list(IMAGE_MODES)}, got {image_mode!r}")
+        room = prompt_token_room(model.config)
+        if not 1 <= max_prompt_tokens <= room:
+            raise ValueError(f"max_prompt_tokens must be in 1..{room} (the model's positions), got {max_prompt_tokens}")
+        self.processor = model.processor
+        self.num_images = int(model.config.num_images)
+        self.proprio_dim = int(model.config.proprio_dim)
+        self.image_size = int(self.processor.image_size)
+        self.image_mode = image_mode
+        self.max_prompt_tokens = max_prompt_tokens
+
+    def describe(self) -> dict[str, Any]:
+        """What ``/info`` says about the inputs taken."""
+        return {
+            "image_mode": self.image_mode,
+            "image_modes": {
+                "prepared": f"the official client's frames: rotated 180 degrees, JPEG round trip, resized to "
+                            f"{self.image_size} x {self.image_size}; the server centre-crops and normalises",
+                "raw": f"frames as the LIBERO env renders them (not {self.image_size} x {self.image_size}); the "
+                       "server runs the whole LIBERO pipeline",
+            },
+            "image_keys": list(IMAGE_KEYS[: self.num_images]),
+            "image_size": self.image_size,
+            "max_prompt_tokens": self.max_prompt_tokens,
+        }
+
+    def __call__(self, body: bytes) -> Prepared:
+        req = parse_request(body, num_images=self.num_images, proprio_dim=self.proprio_dim)
+        mode = req.image_mode or self.image_mode
+        self._check_sizes(req, mode)
+        tokens = len(self.processor.tokenize(req.instruction).input_ids) - 1  # BOS aside
+        if tokens > self.max_prompt_tokens:
+            raise RequestError("instruction", f"the prompt makes {tokens} tokens; this server takes at most "
+                                              f"{self.max_prompt_tokens} (--max-prompt-tokens)")
+        pixels = self.processor.encode_images([list(req.images)], prepared=mode == "prepared")[0]
+        return Prepared(req, pixels, tokens, mode)
+
+    def _check_sizes(self, req: ActRequest, mode: str) -> None:
+        s = self.image_size
+        for key, frame in zip(IMAGE_KEYS, req.images):
+            square = frame.shape[:2] == (s, s)
+            if mode == "prepared" and not square:
+                raise RequestError(key, f"shape {tuple(frame.shape)}: image_mode 'prepared' (the official client's "
+                                        f"frames, rotated and resized) takes {s} x {s} x 3; for frames as the env "
+                                        "renders them send \"image_mode\": \"raw\"")
+            if mode == "raw" and square:
+                raise RequestError(key, f"shape {tuple(frame.shape)}: a {s} x {s} frame is what the official client "
+                                        "sends after rotating and resizing; image_mode 'raw' would rotate it again. "
+                                        "Send it with \"image_mode\": \"prepared\"")
