@@ -349,3 +349,136 @@ def test_served_method_comes_from_the_registry_with_its_options() -> None:
     sessions = Sessions(policy.model.compressor)
     assert not sessions.stateless
     assert type(copy.deepcopy(policy.model.compressor)) is type(policy.model.compressor)
+
+
+# ---------------------------------------------------------------------- image modes
+def test_the_official_clients_frame_gets_the_official_servers_model_input(tiny: OpenVLAOFT, tf_frames: dict) -> None:
+    """The official client's frame (TensorFlow's own rotate + JPEG + resize, from the golden
+    data) is only cropped and normalised in prepared mode: what the official server feeds its
+    model. Treated as a raw frame (the old behaviour) it would be rotated a second time."""
+    from team_vla.models.openvla_oft.image import normalize_for_towers, official_client_frame
+
+    for view in ("agentview", "wrist"):
+        sent = tf_frames[f"libero_spatial_{view}_resized"]  # what prepare_observation sends
+        body = {"full_image": sent, "wrist_image": sent, "state": np.zeros(8), "instruction": "pick"}
+        prepared = Preparer(tiny)(json_numpy.dumps(body).encode())
+        assert prepared.image_mode == "prepared"
+        official_input = normalize_for_towers(tf_frames[f"libero_spatial_{view}_cropped"])  # TF's crop of it
+        pixels = prepared.pixel_values[:6]
+        # our crop reproduces TF's to within one grey level (tests/test_image_pipeline.py)
+        assert (pixels[3:] - official_input[3:]).abs().max().item() * 0.5 * 255 <= 1.0 + 1e-3
+        twice = tiny.processor.encode_images([[sent, sent]])[0, :6]  # the raw pipeline on an already prepared frame
+        assert (twice[3:] - pixels[3:]).abs().mean().item() * 0.5 * 255 > 30  # upside down: far off
+    raw = _obs(5, size=256)
+    client = {**raw, "full_image": official_client_frame(raw["full_image"]),
+              "wrist_image": official_client_frame(raw["wrist_image"])}
+    prepared = Preparer(tiny)(json_numpy.dumps(client).encode())
+    assert torch.equal(prepared.pixel_values, tiny.processor.encode_images([[raw["full_image"], raw["wrist_image"]]])[0])
+
+
+def test_prepare_refuses_sizes_that_contradict_the_mode_and_long_prompts(tiny: OpenVLAOFT) -> None:
+    raw = _obs(6, size=256)
+    with pytest.raises(RequestError, match="image_mode 'prepared'") as info:
+        Preparer(tiny)(json_numpy.dumps(raw).encode())
+    assert info.value.field == "full_image"
+    square = {**raw, "wrist_image": np.zeros((224, 224, 3), np.uint8)}
+    with pytest.raises(RequestError, match="rotate") as info:
+        Preparer(tiny, image_mode="raw")(json_numpy.dumps(square).encode())
+    assert info.value.field == "wrist_image"
+    with pytest.raises(RequestError, match="at most 8") as info:
+        Preparer(tiny, image_mode="raw", max_prompt_tokens=8)(json_numpy.dumps(raw).encode())
+    assert info.value.field == "instruction"
+    with pytest.raises(ValueError, match="max_prompt_tokens"):
+        Preparer(tiny, max_prompt_tokens=5000)  # past the model's positions
+
+
+# ---------------------------------------------------------------------- episode state bounds
+class Holder(Compressor):
+    """A stateful test method holding ``size`` bytes after each frame."""
+
+    name = "holder"
+
+    def __init__(self, size: int = 1000) -> None:
+        super().__init__()
+        self.size, self.buffer = size, None
+
+    def reset(self) -> None:
+        self.buffer = None
+
+    def end(self, state: SequenceState) -> None:
+        self.buffer = torch.zeros(self.size, dtype=torch.uint8)
+
+
+def test_sessions_are_bounded_by_bytes_and_idle_time_and_say_why_state_is_gone() -> None:
+    from team_vla.serve.engine import EpisodeExpired, Sessions, held_bytes
+
+    now = [0.0]
+    sessions = Sessions(Holder(), max_sessions=10, max_bytes=2500, ttl_s=5.0, clock=lambda: now[0])
+    with pytest.raises(EpisodeExpired, match="reset") as info:
+        sessions.get("a", reset=False)  # never started here (or before a restart)
+    assert info.value.status == 409 and info.value.field == "episode"
+    for ep in "abc":
+        sessions.get(ep, reset=True).end(None)  # type: ignore[arg-type]
+        sessions.account([ep])
+    assert held_bytes(sessions.get("c", reset=False)) == 1000
+    assert len(sessions) == 2 and sessions.nbytes == 2000 and sessions.evicted == 1  # 3000 > 2500: "a" went
+    with pytest.raises(EpisodeExpired, match="evicted"):
+        sessions.get("a", reset=False)
+    now[0] = 4.0
+    sessions.get("c", reset=False)
+    now[0] = 8.0  # "b" idle for 8 s, "c" for 4 s
+    with pytest.raises(EpisodeExpired, match="idle"):
+        sessions.get("b", reset=False)
+    assert sessions.get("c", reset=False) is not None and sessions.expired == 1
+    assert sessions.get("b", reset=True).buffer is None  # reset starts it over
+    assert sessions.summary() == {"episodes": 2, "state_bytes": 1000, "episodes_evicted": 1, "episodes_expired": 1}
+
+
+def test_queue_bound_and_deadline(tiny: OpenVLAOFT) -> None:
+    from team_vla.serve.engine import DeadlineExceeded, QueueFull
+
+    team_vla.compress(tiny, None)
+    batcher = Batcher(Engine(tiny, KEY), max_batch=4, max_wait_s=0.0, max_queue=2, timeout_s=0.05)
+    futures = [batcher.submit(_request(tiny, _obs(60 + i))) for i in range(2)]
+    with pytest.raises(QueueFull) as info:
+        batcher.submit(_request(tiny, _obs(62)))
+    assert info.value.retry_after_s >= 1 and batcher.refused == 1
+    futures[1].cancel()  # its client hung up: dropped, never computed
+    threading.Event().wait(0.1)  # past the 50 ms deadline before the batcher starts
+    batcher.start()
+    with pytest.raises(DeadlineExceeded, match="deadline"):
+        futures[0].result(timeout=60)
+    batcher.stop()
+    assert batcher.dropped == 2 and batcher.answered == 0
+
+
+# ---------------------------------------------------------------------- token file
+def test_token_file_must_be_ascii_and_private(tmp_path: Any, capsys: pytest.CaptureFixture[str]) -> None:
+    from team_vla.serve.server import read_token
+
+    token = tmp_path / "token"
+    token.write_text("s3cret-tökén-0123456789\n", encoding="utf-8")
+    assert cli.main(["serve", "--random-model", "tiny", "--token-file", str(token)]) == 2
+    assert "ASCII" in capsys.readouterr().err
+    token.write_text("s3cret-token-0123456789\n")
+    token.chmod(0o644)
+    heard: list[str] = []
+    assert read_token(token, warn=heard.append) == "s3cret-token-0123456789"
+    assert len(heard) == 1 and "readable by others" in heard[0] and "chmod 600" in heard[0]
+    token.chmod(0o600)
+    heard.clear()
+    read_token(token, warn=heard.append)
+    assert heard == []
+
+
+@pytest.mark.parametrize(
+    ("flag", "value"),
+    [("--max-queue", "0"), ("--workers", "0"), ("--state-ttl-s", "0"), ("--state-mb", "-1"),
+     ("--request-timeout-s", "nan"), ("--drain-s", "-1"), ("--header-timeout-s", "0"), ("--max-prompt-tokens", "0")],
+)
+def test_cli_refuses_bad_serving_bounds(flag: str, value: str, capsys: pytest.CaptureFixture[str],
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("TEAM_VLA_DEBUG", raising=False)
+    assert cli.main(["serve", "--random-model", "tiny", flag, value]) == 2
+    err = capsys.readouterr().err
+    assert flag in err and "expected" in err, err
