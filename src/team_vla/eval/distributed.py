@@ -31,6 +31,7 @@ import collections
 import functools
 import logging
 import os
+import re
 import socket
 import sys
 from dataclasses import dataclass, field
@@ -53,6 +54,11 @@ POLL_S = 0.5
 
 class RayUnavailable(RuntimeError):
     """Ray is not installed (or does not import); the message says how to install it."""
+
+
+class RayConnectError(RuntimeError):
+    """``--ray auto|ADDRESS`` found no cluster there, or one this process cannot join; the
+    message is one line saying what the address means and what to do."""
 
 
 class EpisodeAborted(AbortRun, RuntimeError):
@@ -233,10 +239,15 @@ class RayOptions:
             raise ValueError(f"gpus_per_worker must be >= 0, got {self.gpus_per_worker}")
 
 
-def worker_count(options: RayOptions, resources: dict[str, float], episodes: int) -> int:
-    """Actors to start: ``options.workers`` or what the cluster holds, at most one per episode.
+def worker_count(
+    options: RayOptions, resources: dict[str, float], episodes: int, free: dict[str, float] | None = None
+) -> int:
+    """Actors to start: ``options.workers`` or what the cluster holds, at most one per episode
+    (actors beyond what fits wait for resources; the run goes on with those that started).
 
-    Raises ValueError when not even one actor fits the cluster's resources.
+    Raises ValueError when not even one actor fits the cluster's resources, or, with ``free``
+    (``ray.available_resources()``), when none fits what other jobs leave free: its actors
+    would wait without a word.
     """
     cpus, gpus = float(resources.get("CPU", 0.0)), float(resources.get("GPU", 0.0))
     if options.cpus_per_worker > cpus or options.gpus_per_worker > gpus:
@@ -244,6 +255,16 @@ def worker_count(options: RayOptions, resources: dict[str, float], episodes: int
             f"one worker asks for {options.cpus_per_worker:g} CPU and {options.gpus_per_worker:g} GPU; "
             f"the Ray cluster has {cpus:g} CPU and {gpus:g} GPU in all"
         )
+    if free is not None:
+        free_cpus, free_gpus = float(free.get("CPU", 0.0)), float(free.get("GPU", 0.0))
+        if options.cpus_per_worker > free_cpus or options.gpus_per_worker > free_gpus:
+            flag = f"--workers {options.workers}" if options.workers is not None else "--ray"
+            raise ValueError(
+                f"{flag}: no Ray worker can start now: one asks for {options.cpus_per_worker:g} CPU and "
+                f"{options.gpus_per_worker:g} GPU, the cluster has {free_cpus:g} of {cpus:g} CPU and {free_gpus:g} of "
+                f"{gpus:g} GPU free (other jobs hold the rest); wait for them, or lower --cpus-per-worker / "
+                "--gpus-per-worker"
+            )
     fits = int(cpus // options.cpus_per_worker)
     if options.gpus_per_worker > 0:
         fits = min(fits, int(gpus // options.gpus_per_worker))
@@ -405,7 +426,7 @@ def run_eval_ray(
     ray = import_ray()
     say = log or (lambda msg: None)
     wanted = plan.episodes()
-    n = worker_count(options, ray.cluster_resources(), len(wanted))
+    n = worker_count(options, ray.cluster_resources(), len(wanted), free=ray.available_resources())
     if max_worker_deaths < 1:
         raise ValueError(f"max_worker_deaths must be >= 1, got {max_worker_deaths}")
     pool = _Pool(
@@ -537,6 +558,10 @@ def connect(ray: Any, address: str | None) -> bool:
     imported with ``import_ray(loopback=True)``); ``"auto"``: the cluster this
     machine belongs to (``ray start``); otherwise ``HOST:PORT`` of a head node or a
     ``ray://HOST:10001`` client address.
+
+    Raises :class:`RayConnectError` (one line: what the address means, what to do) when no
+    cluster is there or it runs another Ray or Python version; a head node's address is
+    probed first, since Ray itself waits minutes for one that does not answer.
     """
     if ray.is_initialized():
         return False
@@ -544,9 +569,80 @@ def connect(ray: Any, address: str | None) -> bool:
     common: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
     if address in (None, "local"):
         ray.init(include_dashboard=False, object_store_memory=LOCAL_OBJECT_STORE_MB * 1024**2, **common)
-    else:
+        return True
+    if address != "auto":
+        probe_head(address)
+    elif os.environ.get("RAY_ADDRESS", "") not in ("", "auto", "local"):  # what 'auto' then joins
+        probe_head(os.environ["RAY_ADDRESS"], flag="--ray auto ($RAY_ADDRESS)")
+    try:
         ray.init(address=address, **common)
+    except ConnectionError as err:
+        raise RayConnectError(_connection_message(address, err)) from err
+    except RuntimeError as err:
+        if "version" not in str(err).lower():
+            raise
+        raise RayConnectError(version_mismatch_message(address, str(err))) from err
     return True
+
+
+#: what to do when ``--ray auto`` or ``--ray ADDRESS`` finds no cluster
+_START_HINT = (
+    "start one with `ray start --head` (then --ray auto on that machine, or --ray HEAD:6379 from another), "
+    "or use plain --ray for a local cluster of this run"
+)
+
+
+def split_address(address: str) -> tuple[str, int]:
+    """``HOST:PORT``, ``[V6]:PORT`` or ``ray://HOST:PORT`` -> (host, port); ValueError otherwise."""
+    m = re.fullmatch(r"(?:ray://)?(\[[0-9A-Fa-f:.]+\]|[^:/\[\]\s]+):(\d{1,5})", address.strip())
+    if not m or not 1 <= int(m.group(2)) <= 65535:
+        raise ValueError(
+            f"--ray {address!r}: expected nothing (a local cluster), 'auto' or a head node's HOST:PORT "
+            "(e.g. 10.0.0.5:6379; ray://HOST:10001 for Ray Client)"
+        )
+    return m.group(1).strip("[]"), int(m.group(2))
+
+
+def probe_head(address: str, timeout_s: float = 5.0, flag: str = "--ray") -> None:
+    """RayConnectError unless something accepts a TCP connection at ``address`` within ``timeout_s``."""
+    try:
+        host, port = split_address(address)
+    except ValueError as err:
+        raise RayConnectError(str(err).replace("--ray", flag, 1)) from None
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except socket.gaierror as err:
+        raise RayConnectError(f"{flag} {address}: host {host!r} is not known ({err.strerror}); {_START_HINT}") from err
+    except OSError as err:
+        why = err.strerror or (f"no answer in {timeout_s:g} s" if isinstance(err, TimeoutError) else type(err).__name__)
+        raise RayConnectError(f"{flag} {address}: no Ray head node answers at {host}:{port} ({why}); {_START_HINT}") from err
+
+
+def _connection_message(address: str, err: BaseException) -> str:
+    first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+    if address == "auto" and "Could not find any running Ray instance" in first:
+        return (
+            "--ray auto: no Ray cluster runs on this machine ('auto' joins the cluster that `ray start` started "
+            f"here, or the one $RAY_ADDRESS names); {_START_HINT}"
+        )
+    return f"--ray {address}: cannot join the Ray cluster there: {first}"
+
+
+def version_mismatch_message(address: str, text: str) -> str:
+    """Ray's several-line "Version mismatch" error as one line saying what to install."""
+    m = re.search(
+        r"cluster was started with:\s*Ray: (\S+)\s*Python: (\S+).*?was started with:\s*Ray: (\S+)\s*Python: (\S+)",
+        text, re.S,
+    )
+    if m is None:
+        return f"--ray {address}: " + " ".join(text.split())
+    ray_c, py_c, ray_here, py_here = m.groups()
+    return (
+        f"--ray {address}: the cluster runs Ray {ray_c} on Python {py_c}, this process Ray {ray_here} on Python "
+        f"{py_here}; both sides need the same: pip install 'ray=={ray_c}' here (in Python {py_c}), or start the "
+        "cluster from this environment"
+    )
 
 
 # ---------------------------------------------------------------------- the command line
@@ -580,6 +676,11 @@ def check_ray_args(args: argparse.Namespace) -> RayOptions | None:
         raise CliError(f"--gpus-per-worker {args.gpus_per_worker:g}: expected >= 0")
     if not args.ray.strip():
         raise CliError("--ray '': expected nothing, 'auto' or a head node's HOST:PORT")
+    if args.ray not in ("local", "auto"):
+        try:
+            split_address(args.ray)
+        except ValueError as err:
+            raise CliError(str(err)) from None
     if args.video_dir is not None:
         raise CliError("--video-dir does not work with --ray (each worker would write on its own node)")
     return RayOptions(
@@ -643,7 +744,10 @@ def eval_on_ray(args: argparse.Namespace, plan: Any) -> Any:
     make_policy = policy_factory(args, plan.suite)
     store = ResultStore(args.db)
     try:
-        owns = connect(ray, args.ray)  # before the signal handlers: ray.init sets its own SIGTERM one
+        try:
+            owns = connect(ray, args.ray)  # before the signal handlers: ray.init sets its own SIGTERM one
+        except RayConnectError as err:
+            raise CliError(str(err)) from None
         try:
             with deferred_interrupts():  # Ctrl-C / SIGTERM stop at the next safe point
                 outcome = run_eval_ray(
