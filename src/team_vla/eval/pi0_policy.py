@@ -29,6 +29,7 @@ from team_vla.eval.policy import (
     kept_tokens,
     layer_lengths,
     method_options,
+    model_source,
     visual_tokens_in,
 )
 from team_vla.eval.protocol import ACTION_DIM, PolicyInput, check_chunk
@@ -97,26 +98,21 @@ def build_pi0_policy(
     import team_vla
     from team_vla.models.pi0 import Pi0, Pi0Config
 
-    if (checkpoint is None) == (random_model is None):
-        raise ValueError("give exactly one of checkpoint (a folder) and random_model ('pi0-tiny', 'pi05-tiny')")
+    folder = model_source(checkpoint, random_model, RANDOM_PI0_MODELS)
     checked = method_options(suite, method, preset, options)  # fails before the model loads
     if model is not None and model not in PI0_MODELS:
         raise ValueError(f"model must be one of {', '.join(PI0_MODELS)}, got {model!r}")
     dtypes = {"bfloat16": torch.bfloat16, "float32": torch.float32}
     if dtype is not None and dtype not in dtypes:
         raise ValueError(f"dtype for pi0 must be bfloat16 or float32, got {dtype!r}")
-    if checkpoint is not None:
-        folder = Path(checkpoint).expanduser()
-        if not folder.is_dir():
-            raise FileNotFoundError(f"checkpoint folder not found: {folder}")
+    if folder is not None:
         dtype = dtype or "bfloat16"
         net = Pi0.from_pretrained(folder, dtype=dtypes[dtype], device=device, tokenizer=tokenizer)
         if model is not None and (model == "pi05") != net.config.is_pi05:
             raise ValueError(f"--model {model} but {folder} holds a {'pi0.5' if net.config.is_pi05 else 'pi0'} checkpoint")
         model_id = checkpoint_fingerprint(folder)
     else:
-        if random_model not in RANDOM_PI0_MODELS:
-            raise ValueError(f"random model must be one of {', '.join(RANDOM_PI0_MODELS)}, got {random_model!r}")
+        assert random_model is not None
         dtype = dtype or "float32"
         config = Pi0Config.tiny(pi05=random_model.startswith("pi05"))
         net = Pi0.random(config, seed=model_seed, dtype=dtypes[dtype], device=device)

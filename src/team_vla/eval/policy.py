@@ -220,6 +220,22 @@ def _torch_dtype(name: str) -> Any:
     return table[name]
 
 
+def model_source(checkpoint: str | Path | None, random_model: str | None, random_models: tuple[str, ...]) -> Path | None:
+    """The checked model source of a policy builder (both families): the checkpoint folder,
+    or None for a random model; exactly one of them, the folder existing, the name known."""
+    if (checkpoint is None) == (random_model is None):
+        names = ", ".join(repr(n) for n in random_models)
+        raise ValueError(f"give exactly one of checkpoint (a folder) and random_model ({names})")
+    if checkpoint is not None:
+        folder = Path(checkpoint).expanduser()
+        if not folder.is_dir():
+            raise FileNotFoundError(f"checkpoint folder not found: {folder}")
+        return folder
+    if random_model not in random_models:
+        raise ValueError(f"random model must be one of {', '.join(random_models)}, got {random_model!r}")
+    return None
+
+
 def method_options(suite: str, method: str, preset: str | None, options: dict[str, Any] | None) -> Any:
     """A registered method's checked options for a suite (both model families' policies).
 
@@ -269,19 +285,13 @@ def build_policy(
     from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
     from team_vla.models.openvla_oft.stats import suite_unnorm_key
 
-    if (checkpoint is None) == (random_model is None):
-        raise ValueError("give exactly one of checkpoint (a folder) and random_model ('tiny')")
+    folder = model_source(checkpoint, random_model, RANDOM_MODELS)
     opts = method_options(suite, method, preset, options)
-    if checkpoint is not None:
-        folder = Path(checkpoint).expanduser()
-        if not folder.is_dir():
-            raise FileNotFoundError(f"checkpoint folder not found: {folder}")
+    if folder is not None:
         dtype = dtype or "bfloat16"
         model = OpenVLAOFT.from_pretrained(folder, dtype=_torch_dtype(dtype), device=device)
         model_id = checkpoint_fingerprint(folder)
     else:
-        if random_model not in RANDOM_MODELS:
-            raise ValueError(f"random model must be one of {', '.join(RANDOM_MODELS)}, got {random_model!r}")
         dtype = dtype or "float32"
         cfg = OFTConfig.tiny()
         if random_layers is not None:

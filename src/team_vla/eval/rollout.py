@@ -10,8 +10,9 @@ from __future__ import annotations
 import random
 import time
 from collections import deque
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -113,69 +114,61 @@ def run_episode(
     if open_loop_steps is not None and open_loop_steps < 1:
         raise ValueError(f"open_loop_steps must be >= 1 or None, got {open_loop_steps}")
 
-    t0 = time.perf_counter()
     result = EpisodeResult(success=False, steps=0)
+    with _failures_kept(result):  # the result fills as it goes, so a failure keeps what happened
+        from team_vla.eval.libero_env import reset_env
+
+        seed_everything(seed)
+        policy.reset()
+        obs = reset_env(env, init_state, seed)
+        checkpoint()
+        for _ in range(num_noops):
+            obs, _, _, _ = env.step(list(NOOP_ACTION))
+            checkpoint()
+
+        queue: deque[np.ndarray] = deque()
+        transform = getattr(policy, "action_transform", gripper_transform)  # pi0: actions sent as predicted
+        while result.steps < max_steps:
+            if on_frame is not None:
+                on_frame(obs[AGENT_VIEW_KEY])
+            if not queue:
+                q = policy.query(policy_input(obs), instruction)
+                checkpoint()
+                chunk = q.actions if open_loop_steps is None else q.actions[:open_loop_steps]
+                queue.extend(chunk)
+                result.latencies_ms.append(q.latency_ms)
+                if q.kept_stage1 is not None:
+                    result.kept_stage1.append(q.kept_stage1)
+                if q.kept_stage2 is not None:
+                    result.kept_stage2.append(q.kept_stage2)
+                if q.layer_lengths is not None:
+                    result.layer_lengths.append(q.layer_lengths)
+                if q.visual_in is not None:
+                    result.visual_in.append(q.visual_in)
+                for k, v in q.timings_ms.items():
+                    result.timings_ms[k] = result.timings_ms.get(k, 0.0) + float(v)
+            action = transform(queue.popleft())
+            obs, _, done, _ = env.step(action.tolist())
+            checkpoint()  # a Ctrl-C requested during the step stops here (the episode is rerun)
+            result.steps += 1
+            if done:
+                result.success = True
+                break
+        if on_frame is not None:
+            on_frame(obs[AGENT_VIEW_KEY])
+    return result
+
+
+@contextmanager
+def _failures_kept(result: EpisodeResult) -> Iterator[None]:
+    """Time the episode into ``result.wall_s``; an ``Exception`` of it becomes
+    :class:`EpisodeFailed` carrying ``result`` (AbortRun and interruptions pass through)."""
+    t0 = time.perf_counter()
     try:
-        _rollout(env, policy, instruction, init_state, seed, max_steps, num_noops, open_loop_steps, on_frame, result)
+        yield
     except AbortRun:
         raise
     except Exception as err:  # noqa: BLE001 - any error of the episode is its failure (official eval)
         result.wall_s = time.perf_counter() - t0
         raise EpisodeFailed(result, err) from err
     result.wall_s = time.perf_counter() - t0
-    return result
-
-
-def _rollout(
-    env: Any,
-    policy: Policy,
-    instruction: str,
-    init_state: np.ndarray,
-    seed: int,
-    max_steps: int,
-    num_noops: int,
-    open_loop_steps: int | None,
-    on_frame: FrameSink | None,
-    result: EpisodeResult,
-) -> None:
-    """The episode itself, filling ``result`` as it goes (so a failure keeps what happened)."""
-    from team_vla.eval.libero_env import reset_env
-
-    seed_everything(seed)
-    policy.reset()
-    obs = reset_env(env, init_state, seed)
-    checkpoint()
-    for _ in range(num_noops):
-        obs, _, _, _ = env.step(list(NOOP_ACTION))
-        checkpoint()
-
-    queue: deque[np.ndarray] = deque()
-    transform = getattr(policy, "action_transform", gripper_transform)  # pi0: actions sent as predicted
-    while result.steps < max_steps:
-        if on_frame is not None:
-            on_frame(obs[AGENT_VIEW_KEY])
-        if not queue:
-            q = policy.query(policy_input(obs), instruction)
-            checkpoint()
-            chunk = q.actions if open_loop_steps is None else q.actions[:open_loop_steps]
-            queue.extend(chunk)
-            result.latencies_ms.append(q.latency_ms)
-            if q.kept_stage1 is not None:
-                result.kept_stage1.append(q.kept_stage1)
-            if q.kept_stage2 is not None:
-                result.kept_stage2.append(q.kept_stage2)
-            if q.layer_lengths is not None:
-                result.layer_lengths.append(q.layer_lengths)
-            if q.visual_in is not None:
-                result.visual_in.append(q.visual_in)
-            for k, v in q.timings_ms.items():
-                result.timings_ms[k] = result.timings_ms.get(k, 0.0) + float(v)
-        action = transform(queue.popleft())
-        obs, _, done, _ = env.step(action.tolist())
-        checkpoint()  # a Ctrl-C requested during the step stops here (the episode is rerun)
-        result.steps += 1
-        if done:
-            result.success = True
-            break
-    if on_frame is not None:
-        on_frame(obs[AGENT_VIEW_KEY])
