@@ -70,6 +70,15 @@ def _post_full(url: str, body: bytes, headers: dict[str, str] | None = None,
         conn.close()
 
 
+def _slow_upload(url: str, token: str | None = None) -> socket.socket:
+    """A connection that sent its request head and the start of a 100 kB body, then stalls."""
+    host, port = url.removeprefix("http://").split(":")
+    s = socket.create_connection((host, int(port)), timeout=10)
+    auth = f"Authorization: Bearer {token}\r\n".encode() if token else b""
+    s.sendall(b"POST /act HTTP/1.1\r\nHost: x\r\n" + auth + b"Content-Length: 100000\r\n\r\n{\"instruction\": ")
+    return s
+
+
 def _act(url: str, obs: dict[str, Any], **extra: Any) -> tuple[int, Any]:
     return _post(url, json_numpy.dumps({**obs, **extra}).encode())
 
@@ -215,9 +224,16 @@ BAD = {
 }
 
 
+@pytest.fixture(scope="module")
+def good(reference: OFTPolicy) -> tuple[bytes, np.ndarray]:
+    """One good request (as the official client sends it) and its expected answer."""
+    raw = _raw(100)
+    return json_numpy.dumps(_official(raw)).encode(), _direct(reference, raw)
+
+
 @pytest.mark.parametrize("case", list(BAD))
 def test_a_bad_request_gets_its_4xx_and_the_next_good_one_succeeds(
-    case: str, server: ServerProcess, reference: OFTPolicy
+    case: str, server: ServerProcess, good: tuple[bytes, np.ndarray]
 ) -> None:
     body, status, field = BAD[case]
     got_status, answer = _post(server.url, body)
@@ -226,9 +242,8 @@ def test_a_bad_request_gets_its_4xx_and_the_next_good_one_succeeds(
     assert "Traceback" not in json.dumps(answer)
     if case == "instruction over the token limit":
         assert "tokens" in answer["error"] and "64" in answer["error"]
-    raw = _raw(100 + list(BAD).index(case))
-    status, chunk = _act(server.url, _official(raw))
-    assert status == 200 and np.array_equal(np.asarray(chunk), _direct(reference, raw))
+    status, chunk = _post(server.url, good[0])
+    assert status == 200 and np.array_equal(np.asarray(chunk), good[1])
 
 
 # ---------------------------------------------------------------------- item 3: episode state never lost silently
@@ -317,11 +332,14 @@ def test_a_client_hang_up_is_one_log_line(server: ServerProcess) -> None:
 
 
 # ---------------------------------------------------------------------- item 3: bounded by bytes and idle time
-def test_episode_state_is_bounded_by_bytes_and_idle_time() -> None:
+def test_episode_state_is_bounded_by_bytes_and_idle_time_and_a_second_signal_exits_at_once() -> None:
     """VLA-Cache holds ~1.9 MiB per tiny episode: with --state-mb 5 the oldest are evicted
-    (and say so when they come back); with --state-ttl-s 1 an idle episode expires."""
+    (and say so when they come back); with --state-ttl-s 1.5 an idle episode expires.
+    Then (the same process, to save a start): a slow upload holds the 120 s drain after
+    SIGTERM, and a second SIGTERM exits at once (status 1)."""
     proc = ServerProcess("--random-model", "tiny", "--method", "vla_cache", "--state-mb", "5",
-                         "--state-ttl-s", "1.5", "--max-wait-ms", "0")
+                         "--state-ttl-s", "1.5", "--max-wait-ms", "0", "--drain-s", "120", "--body-timeout-s", "120")
+    stalled = None
     try:
         client = PolicyClient(proc.url, timeout=60)
         obs = _official(_raw(30))
@@ -340,8 +358,20 @@ def test_episode_state_is_bounded_by_bytes_and_idle_time() -> None:
             client.act(frames, obs["instruction"], obs["state"], "d")
         assert info.value.status == 409 and "idle" in info.value.body["error"], info.value.body
         assert client.health()["episodes_expired"] >= 1
+
+        stalled = _slow_upload(proc.url)
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        proc.proc.send_signal(signal.SIGTERM)
+        time.sleep(1.0)
+        assert proc.proc.poll() is None  # draining: waits for the slow upload
+        proc.proc.send_signal(signal.SIGTERM)
+        assert proc.proc.wait(10) == 1 and time.monotonic() - t0 < 6
+        assert any("second signal" in line for line in proc.stderr)
     finally:
-        assert proc.terminate() == 0
+        if stalled is not None:
+            stalled.close()
+        proc.kill()
 
 
 # ---------------------------------------------------------------------- auth
@@ -349,7 +379,9 @@ def test_auth_on(tmp_path: Path, reference: OFTPolicy) -> None:
     token = "s3cret-token-0123456789"
     (tmp_path / "token").write_text(token + "\n")
     (tmp_path / "token").chmod(0o600)
-    proc = ServerProcess("--random-model", "tiny", "--token-file", str(tmp_path / "token"), token=token)
+    proc = ServerProcess("--random-model", "tiny", "--token-file", str(tmp_path / "token"), "--drain-s", "2",
+                         "--body-timeout-s", "120", token=token)
+    stalled = None
     try:
         raw = _raw(3)
         body = json_numpy.dumps(_official(raw)).encode()
@@ -365,8 +397,17 @@ def test_auth_on(tmp_path: Path, reference: OFTPolicy) -> None:
         assert status == 200 and np.array_equal(np.asarray(chunk), _direct(reference, raw))
         client = PolicyClient(proc.url, token=token)
         assert client.info()["auth"] is True and client.health()["answered"] == 1
+
+        # then (the same process, to save a start): with --drain-s 2 a stalled upload cannot hold SIGTERM's drain
+        stalled = _slow_upload(proc.url, token)
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        assert proc.terminate(timeout=30) == 0
+        assert time.monotonic() - t0 < 12
     finally:
-        assert proc.terminate() == 0
+        if stalled is not None:
+            stalled.close()
+        proc.kill()
 
 
 # ---------------------------------------------------------------------- item 4 and shutdown
@@ -426,40 +467,3 @@ def test_queue_bound_abandoned_requests_and_sigterm(reference: OFTPolicy) -> Non
         np.testing.assert_allclose(chunk, _direct(reference, o), **TOL)
     with pytest.raises(ServerError):
         PolicyClient(proc.url, timeout=5).health()  # gone: new requests are refused
-
-
-def test_sigterm_drain_is_bounded_and_a_second_signal_exits_at_once() -> None:
-    """A slow upload holds the drain: with --drain-s 2 the process still exits (status 0) soon
-    after; with a long drain, a second SIGTERM exits at once (status 1)."""
-    procs: dict[str, ServerProcess] = {}
-    starters = [threading.Thread(target=lambda n=name, d=drain: procs.__setitem__(n, ServerProcess(
-        "--random-model", "tiny", "--method", "none", "--drain-s", d, "--body-timeout-s", "120")))
-        for name, drain in (("bounded", "2"), ("twice", "120"))]
-    for t in starters:
-        t.start()
-    for t in starters:
-        t.join(180)
-    sockets = []
-    try:
-        for name in ("bounded", "twice"):
-            host, port = procs[name].url.removeprefix("http://").split(":")
-            s = socket.create_connection((host, int(port)), timeout=10)
-            s.sendall(b"POST /act HTTP/1.1\r\nHost: x\r\nContent-Length: 100000\r\n\r\n{\"instruction\": ")
-            sockets.append(s)
-        time.sleep(0.3)
-        t0 = time.monotonic()
-        procs["bounded"].proc.send_signal(signal.SIGTERM)
-        procs["twice"].proc.send_signal(signal.SIGTERM)
-        time.sleep(1.0)
-        assert procs["twice"].proc.poll() is None  # draining: waits for the slow upload
-        procs["twice"].proc.send_signal(signal.SIGTERM)
-        assert procs["twice"].proc.wait(10) == 1
-        assert time.monotonic() - t0 < 6
-        assert any("second signal" in line for line in procs["twice"].stderr)
-        assert procs["bounded"].proc.wait(30) == 0
-        assert time.monotonic() - t0 < 15
-    finally:
-        for s in sockets:
-            s.close()
-        for p in procs.values():
-            p.kill()
