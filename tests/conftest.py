@@ -152,6 +152,22 @@ def pi0_golden(pi0_golden_dir: Path):
     return load
 
 
+@pytest.fixture(scope="session")
+def lerobot_golden(pi0_golden_dir: Path):
+    """``load(case) -> LeRobotGoldenCase`` from ``<pi0 golden>/lerobot`` (same layout under
+    ``$TEAM_VLA_PI0_GOLDEN_DIR``), cached per case."""
+    from team_vla.models.pi0.golden import load_lerobot_case
+
+    cache: dict = {}
+
+    def load(case: str):
+        if case not in cache:
+            cache[case] = load_lerobot_case(pi0_golden_dir / "lerobot", case)
+        return cache[case]
+
+    return load
+
+
 @pytest.fixture
 def one_torch_thread():
     """Small models on one thread: with a second busy process on 2 cores, two OpenMP threads

@@ -86,12 +86,33 @@ def test_real_episode_chunks_of_five_and_raw_gripper() -> None:
     assert not np.isin(np.array(policy_steps)[:, 6], [-1.0, 1.0]).all()  # the gripper is not binarised
 
 
+def test_pi0_options_change_the_conventions_and_the_run_key() -> None:
+    default = build_pi0_policy(suite="libero_goal", random_model="pi0-tiny", method="none")
+    plain = build_pi0_policy(suite="libero_goal", random_model="pi0-tiny", method="none",
+                             pi0_options={"delta_actions": False})
+    assert default.info.model_id == "random:pi0-tiny:seed=0[pi0;openpi-libero]"
+    assert plain.info.model_id == ("random:pi0-tiny:seed=0[pi0;openpi;delta_actions=False;state_in_prompt=False;"
+                                   "prompt_state_dims=8]")
+    assert default.model.conventions.delta_actions and not plain.model.conventions.delta_actions
+    x = _inputs(3)
+    import torch
+
+    torch.manual_seed(0)
+    a = default.query(x, "open the drawer").actions
+    torch.manual_seed(0)
+    b = plain.query(x, "open the drawer").actions
+    np.testing.assert_allclose(a[:, :6] - b[:, :6], np.broadcast_to(x.proprio[:6], (REPLAN_STEPS, 6)), atol=1e-9)
+    with pytest.raises(ValueError, match="unknown pi0 option"):
+        build_pi0_policy(suite="libero_goal", random_model="pi0-tiny", pi0_options={"colour": 1})
+
+
 @pytest.mark.libero
 def test_cli_runs_a_real_pi0_episode_with_team(tmp_path: Path) -> None:
     db = tmp_path / "results.sqlite"
     proc = subprocess.run(
         _cli("eval", "--suite", "libero_spatial", "--random-model", "pi0-tiny", "--method", "team", "--tasks", "0",
-             "--trials", "1", "--max-steps", "10", "--db", str(db), "--no-progress"),
+             "--trials", "1", "--max-steps", "10", "--db", str(db), "--no-progress",
+             "--pi0-option", "delta_actions=false"),
         cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=400,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -104,6 +125,10 @@ def test_cli_runs_a_real_pi0_episode_with_team(tmp_path: Path) -> None:
     report = subprocess.run(_cli("report", "--db", str(db), "--json"), cwd=tmp_path, env=_env(),
                             capture_output=True, text=True, timeout=120)
     assert report.returncode == 0 and "pi0-tiny" in report.stdout
+    assert "delta_actions=False" in report.stdout  # the convention override is part of the run key
+    text = subprocess.run(_cli("report", "--db", str(db)), cwd=tmp_path, env=_env(), capture_output=True, text=True,
+                          timeout=120)
+    assert "[pi0;openpi;delta_actions=False" in text.stdout
 
 
 def test_cli_rejects_bad_pi0_arguments(tmp_path: Path) -> None:
@@ -114,6 +139,7 @@ def test_cli_rejects_bad_pi0_arguments(tmp_path: Path) -> None:
         (["--random-model", "pi0-large"], "--random-model 'pi0-large'"),
         (["--random-model", "pi0-tiny", "--tokenizer", str(tmp_path / "none.model")], "--tokenizer"),
         (["--random-model", "pi05-tiny", "--unnorm-key", "libero_goal_no_noops"], "--unnorm-key applies to OpenVLA-OFT"),
+        (["--random-model", "pi0-tiny", "--pi0-option", "delta_actions=maybe"], "must be true or false"),
     ):
         proc = subprocess.run([sys.executable, "-m", "team_vla.cli", "eval", "--suite", "libero_goal", *args],
                               cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=120)

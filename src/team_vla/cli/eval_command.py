@@ -34,6 +34,11 @@ def register(sub: Any) -> None:
     ev.add_argument("--model", default="oft", help="model family: 'oft' (default), 'pi0' or 'pi05' (openpi protocol)")
     ev.add_argument("--tokenizer", metavar="FILE", default=None, help="pi0: PaliGemma tokenizer.model if the folder has none")
     ev.add_argument(
+        "--pi0-option", metavar="KEY=VALUE", action="append", default=None,
+        help="pi0: override a checkpoint convention the folder does not state (repeatable): delta_actions=true|false, "
+        "state_in_prompt=true|false, prompt_state_dims=8|32; stored in the run key (docs/pi0.md)",
+    )
+    ev.add_argument(
         "--method", default="team",
         help="compression method: 'team' (default), 'none', 'random', 'uniform', 'fastv', 'sparsevlm', "
         "'efficientvla', 'tome' (see docs/methods.md)",
@@ -59,6 +64,22 @@ def register(sub: Any) -> None:
 
     add_ray_arguments(ev)  # --ray, --workers, --cpus-per-worker, --gpus-per-worker (docs/ray.md)
     ev.set_defaults(func=cmd_eval)
+
+
+def pi0_options(items: list[str] | None) -> dict[str, Any]:
+    """``--pi0-option key=value`` items -> the overrides ``Pi0.from_pretrained`` takes."""
+    from team_vla.models.pi0.conventions import parse_option
+
+    out: dict[str, Any] = {}
+    for item in items or []:
+        try:
+            key, value = parse_option(item)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+        if key in out and out[key] != value:
+            raise CliError(f"--pi0-option {key} given twice with different values ({out[key]} and {value})")
+        out[key] = value
+    return out
 
 
 def normalise_servers(args: argparse.Namespace) -> None:
@@ -112,6 +133,9 @@ def validate_eval_args(args: argparse.Namespace) -> Any:
         raise CliError("--unnorm-key applies to OpenVLA-OFT; a pi0 folder carries one set of norm stats (assets/<id>/)")
     if args.tokenizer is not None and not Path(args.tokenizer).is_file():
         raise CliError(f"--tokenizer {args.tokenizer}: file not found (PaliGemma's SentencePiece tokenizer.model)")
+    args.pi0_options = pi0_options(args.pi0_option)
+    if args.pi0_options and not pi0_family:
+        raise CliError("--pi0-option applies to --model pi0 / pi05 (or --random-model pi0-tiny / pi05-tiny)")
     if args.video_all and args.video_dir is None:
         raise CliError("--video-all needs --video-dir")
     if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
@@ -185,6 +209,7 @@ def eval_here(args: argparse.Namespace, plan: Any) -> Any:
                 device=args.device,
                 dtype=args.dtype,
                 tokenizer=args.tokenizer,
+                pi0_options=args.pi0_options,
             )
         else:
             policy = build_policy(

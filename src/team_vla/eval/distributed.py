@@ -713,6 +713,7 @@ def policy_factory(args: argparse.Namespace, suite: str) -> Callable[[], Any] | 
             build_pi0_policy, suite=suite, model=None if args.model == "oft" else args.model,
             checkpoint=args.checkpoint, random_model=args.random_model, method=args.method, preset=args.preset,
             options=args.options, device=args.device, dtype=args.dtype, tokenizer=args.tokenizer,
+            pi0_options=getattr(args, "pi0_options", None),
         )
     from team_vla.eval.policy import build_policy
 

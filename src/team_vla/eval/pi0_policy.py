@@ -87,11 +87,14 @@ def build_pi0_policy(
     dtype: str | None = None,
     model_seed: int = 0,
     tokenizer: str | Path | None = None,
+    pi0_options: dict[str, Any] | None = None,
 ) -> Pi0Policy:
     """Load a pi0 / pi0.5 folder (or a random tiny one), attach the method, wrap it.
 
     ``method`` is any registered name with its ``options``; TEAM's ``preset`` defaults to the
-    suite's own, with pi0's merge layer (9 of 18).
+    suite's own, with pi0's merge layer (9 of 18). ``pi0_options`` override the checkpoint's
+    conventions (``delta_actions``, ``state_in_prompt``, ``prompt_state_dims``); the
+    conventions in force are part of the model id, hence of the run key.
     """
     import torch
 
@@ -107,7 +110,7 @@ def build_pi0_policy(
         raise ValueError(f"dtype for pi0 must be bfloat16 or float32, got {dtype!r}")
     if folder is not None:
         dtype = dtype or "bfloat16"
-        net = Pi0.from_pretrained(folder, dtype=dtypes[dtype], device=device, tokenizer=tokenizer)
+        net = Pi0.from_pretrained(folder, dtype=dtypes[dtype], device=device, tokenizer=tokenizer, **(pi0_options or {}))
         if model is not None and (model == "pi05") != net.config.is_pi05:
             raise ValueError(f"--model {model} but {folder} holds a {'pi0.5' if net.config.is_pi05 else 'pi0'} checkpoint")
         model_id = checkpoint_fingerprint(folder)
@@ -120,6 +123,8 @@ def build_pi0_policy(
             from team_vla.models.pi0.tokenizer import Pi0Tokenizer
 
             net.tokenizer = Pi0Tokenizer(tokenizer, config.max_token_len)
+        net.conventions = net.conventions.with_overrides(pi0_options)
+        net.convention_overrides = dict(pi0_options or {})
         model_id = f"random:{random_model}:seed={model_seed}"
     if method == "team":
         preset = preset or suite
@@ -132,5 +137,7 @@ def build_pi0_policy(
         raise FileNotFoundError(net._tokenizer_error)
     if not hasattr(net.norm_stats, "mode"):
         raise FileNotFoundError(net._norm_stats_error)
-    info = PolicyInfo(model_id + "[openpi-libero]", method, preset, config_dict, str(device), dtype)
+    label = net.conventions.label(overridden=bool(net.convention_overrides))
+    family = "pi05" if net.config.is_pi05 else "pi0"  # the run records which model it priced (report FLOPs)
+    info = PolicyInfo(f"{model_id}[{family};{label}]", method, preset, config_dict, str(device), dtype)
     return Pi0Policy(net, info)

@@ -16,12 +16,18 @@ Formats (``pi0-libero.md`` section 3):
   ``Pi0Config.to_dict()`` (key ``team_vla_pi0``).
 
 Every tensor the model needs must be present exactly once with its shape; any other tensor
-is an error naming the file. Nothing in the folder is ever written.
+is an error naming the file. The only exceptions are LeRobot's own key fixes
+(``_fix_pytorch_state_dict_keys``, LeRobot 0.4.4 ``modeling_pi0.py`` / ``modeling_pi05.py``),
+applied as LeRobot applies them, to names without the ``model.`` prefix (openpi-converted
+files; a LeRobot-saved folder's names pass unchanged), each listed in :data:`KEY_FIXES` and
+recorded in ``Pi0.checkpoint_fixes``. LeRobot >= 0.5 stores ``lm_head`` untied from the
+embedding (unused at inference): it is skipped. Nothing in the folder is ever written.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,10 +36,24 @@ import torch
 from torch import nn
 
 from team_vla.models.pi0.config import Pi0Config
+from team_vla.models.pi0.conventions import LEROBOT_LIBERO_CAMERAS, Pi0Conventions, from_lerobot_config
 from team_vla.models.pi0.precision import keeps_float32
 from team_vla.models.pi0.protocol import NormStats
 
-__all__ = ["CheckpointFolder", "inspect_folder", "load_state", "read_norm_stats", "save_folder"]
+__all__ = ["CheckpointFolder", "KEY_FIXES", "conventions_from_folder", "inspect_folder", "key_fixes", "load_state",
+           "read_norm_stats", "save_folder"]
+
+_EXPERT_NORM_WEIGHT = re.compile(
+    r"^paligemma_with_expert\.gemma_expert\.model\.(layers\.\d+\.(input_layernorm|post_attention_layernorm)|norm)\.weight$"
+)
+#: LeRobot's key fixes (``_fix_pytorch_state_dict_keys``) on names without ``model.``:
+#: (model family, what, how). Renamed names must then match the model exactly.
+KEY_FIXES = (
+    ("pi0", "time_mlp_* -> action_time_mlp_*", "renamed"),
+    ("pi05", "action_time_mlp_* -> time_mlp_*", "renamed"),
+    ("pi05", "state_proj.* (pi0.5 has no state token)", "dropped"),
+    ("pi05", "expert input_layernorm / post_attention_layernorm / norm .weight (adaRMS norms have none)", "dropped"),
+)
 
 _PG = "paligemma_with_expert.paligemma."
 _EMBED = _PG + "model.language_model.embed_tokens.weight"
@@ -93,19 +113,82 @@ def inspect_folder(path: str | Path) -> CheckpointFolder:
     return CheckpointFolder(folder, kind, weights, config_json, prefix, names)
 
 
+def is_pi05_folder(ck: CheckpointFolder) -> bool:
+    """pi0.5 iff the expert's norms are adaRMS (``...input_layernorm.dense.weight``); a LeRobot
+    ``type`` must agree. (``time_mlp_*`` names alone do not decide: LeRobot renames them.)"""
+    names = {n[len(ck.prefix) :] for n in ck.tensor_names}
+    pi05 = "paligemma_with_expert.gemma_expert.model.layers.0.input_layernorm.dense.weight" in names
+    typ = ck.config_json.get("type") if ck.kind == "lerobot" else None
+    if typ is not None and (typ == "pi05") != pi05:
+        raise ValueError(f"{ck.folder}/config.json says type={typ!r} but the tensors are {'pi0.5' if pi05 else 'pi0'}")
+    return pi05
+
+
+def conventions_from_folder(ck: CheckpointFolder, config: Pi0Config) -> Pi0Conventions:
+    """The conventions the folder states; openpi's LIBERO defaults where it states none."""
+    pi05 = config.is_pi05
+    if ck.kind == "lerobot":
+        conv = from_lerobot_config(ck.config_json, pi05, str(ck.folder))
+        res = ck.config_json.get("image_resolution")
+        if res is not None and list(res) != [config.vision.image_size] * 2:
+            raise ValueError(f"{ck.folder}/config.json: image_resolution {res} but the model takes "
+                             f"{config.vision.image_size} x {config.vision.image_size}")
+        if "use_relative_actions" not in ck.config_json and "pretrained_revision" not in ck.config_json:
+            from dataclasses import replace
+
+            conv = replace(conv, resize_pad=-1.0)  # LeRobot <= 0.4 pads the [0, 1] frame with -1
+    elif ck.kind == "team_vla" and "conventions" in ck.config_json:
+        d = dict(ck.config_json["conventions"])
+        d["delta_mask"] = tuple(d.get("delta_mask", ()))
+        d["camera_frames"] = tuple(d.get("camera_frames", ()))
+        d["assumed"] = ()
+        conv = Pi0Conventions(**d)
+    else:
+        conv = Pi0Conventions.openpi_libero(pi05)
+        libero = (ck.folder / "assets" / "physical-intelligence" / "libero").is_dir()
+        if ck.kind == "openpi" and not libero:
+            from dataclasses import replace
+
+            conv = replace(conv, assumed=(
+                f"delta_actions={conv.delta_actions} and state_in_prompt=False (openpi's "
+                f"{'pi05_libero' if pi05 else 'pi0_libero'}; the folder has no assets/physical-intelligence/libero)",))
+    if conv.num_views != config.num_views:
+        raise ValueError(f"{ck.folder}: its cameras fill {conv.num_views} slot(s) {list(conv.camera_frames)} but the "
+                         f"config has num_views={config.num_views}")
+    return conv
+
+
+def key_fixes(names: list[str], pi05: bool) -> tuple[dict[str, str | None], list[str]]:
+    """LeRobot's key fixes on un-prefixed names: ``{stored name: model name or None (dropped)}``
+    for the names a fix touches, and one line per fix applied (with its count)."""
+    out: dict[str, str | None] = {}
+    counts: dict[str, int] = {}
+    for n in names:
+        new: str | None = n
+        if not pi05 and n.startswith("time_mlp_"):
+            new, what = "action_" + n, KEY_FIXES[0][1]
+        elif pi05 and n.startswith("action_time_mlp_"):
+            new, what = n[len("action_") :], KEY_FIXES[1][1]
+        elif pi05 and n.startswith("state_proj."):
+            new, what = None, KEY_FIXES[2][1]
+        elif pi05 and _EXPERT_NORM_WEIGHT.match(n):
+            new, what = None, KEY_FIXES[3][1]
+        else:
+            continue
+        out[n] = new
+        counts[what] = counts.get(what, 0) + 1
+    return out, [f"LeRobot key fix: {what} ({k} tensor(s))" for what, k in counts.items()]
+
+
 def config_from_folder(ck: CheckpointFolder) -> Pi0Config:
     """The model config a folder describes (tensor names decide pi0 vs pi0.5)."""
     c = ck.config_json
     if ck.kind == "team_vla":
-        return Pi0Config.from_dict(c)
-    names = {n[len(ck.prefix) :] for n in ck.tensor_names}
-    pi05 = "time_mlp_in.weight" in names
+        return Pi0Config.from_dict({k: v for k, v in c.items() if k != "conventions"})
+    pi05 = is_pi05_folder(ck)
     if ck.kind == "lerobot":
-        typ = c.get("type")
-        if typ is not None and (typ == "pi05") != pi05:
-            raise ValueError(f"{ck.folder}/config.json says type={typ!r} but the tensors are {'pi0.5' if pi05 else 'pi0'}")
         base = Pi0Config.pi05() if pi05 else Pi0Config.pi0()
-        changes: dict[str, Any] = {}
+        changes: dict[str, Any] = {"num_views": from_lerobot_config(c, pi05, str(ck.folder)).num_views}
         if "chunk_size" in c:
             changes["action_horizon"] = int(c["chunk_size"])
         if "tokenizer_max_length" in c:
@@ -130,19 +213,34 @@ def expected_shapes(model: nn.Module) -> dict[str, tuple[int, ...]]:
     return {n: tuple(t.shape) for n, t in model.state_dict().items() if n != _LM_HEAD}
 
 
-def load_state(model: nn.Module, ck: CheckpointFolder, dtype: torch.dtype, device: torch.device) -> None:
-    """Assign every tensor (cast per openpi's precision policy) into a meta-built model."""
+def load_state(model: nn.Module, ck: CheckpointFolder, dtype: torch.dtype, device: torch.device) -> list[str]:
+    """Assign every tensor (cast per openpi's precision policy) into a meta-built model; returns
+    the LeRobot key fixes that were applied."""
     from safetensors import safe_open
 
     want = expected_shapes(model)
-    names = [n[len(ck.prefix) :] for n in ck.tensor_names]
-    have = set(names)
+    stored_names = [n[len(ck.prefix) :] for n in ck.tensor_names]
+    fixes: list[str] = []
+    source = {n: n for n in stored_names}  # model name -> stored name (without the prefix)
+    if not ck.prefix and ck.kind != "team_vla":
+        renames, fixes = key_fixes(stored_names, model.config.is_pi05)  # type: ignore[attr-defined]
+        for old, new in renames.items():
+            del source[old]
+            if new is not None:
+                if new in source:
+                    raise ValueError(f"{ck.weights}: both {old} and {new} are stored (LeRobot's key fix maps one onto the other)")
+                source[new] = old
+    have = set(source)
     # The tied embedding may be stored as lm_head (openpi, save_model), embed_tokens, or both.
     alias = None
+    check_tie = False
     if _EMBED not in have and _LM_HEAD in have:
         alias = _LM_HEAD
     elif _EMBED in have and _LM_HEAD in have:
         have.discard(_LM_HEAD)
+        check_tie = ck.kind != "lerobot"
+        if not check_tie:
+            fixes.append("LeRobot >= 0.5 untied lm_head.weight (unused at inference): skipped, embed_tokens kept")
     missing = sorted(set(want) - have - ({_EMBED} if alias else set()))
     unknown = sorted(have - set(want) - ({_LM_HEAD} if alias else set()))
     problems = []
@@ -154,7 +252,7 @@ def load_state(model: nn.Module, ck: CheckpointFolder, dtype: torch.dtype, devic
         raise ValueError(f"{ck.weights} does not match a {type(model).__name__} of this config: " + "; ".join(problems))
     with safe_open(str(ck.weights), framework="pt") as f:
         for name, shape in want.items():
-            stored = alias if (name == _EMBED and alias) else name
+            stored = source[alias] if (name == _EMBED and alias) else source[name]
             t = f.get_tensor(ck.prefix + stored)
             if tuple(t.shape) != shape:
                 raise ValueError(f"{ck.weights}: {stored} has shape {tuple(t.shape)}, the model needs {shape}")
@@ -163,11 +261,12 @@ def load_state(model: nn.Module, ck: CheckpointFolder, dtype: torch.dtype, devic
             target = torch.float32 if keeps_float32(name) else dtype
             owner, _, leaf = name.rpartition(".")
             setattr(model.get_submodule(owner), leaf, nn.Parameter(t.to(device=device, dtype=target), requires_grad=False))
-        if _EMBED in have and _LM_HEAD in set(names) and alias is None:
-            head = f.get_tensor(ck.prefix + _LM_HEAD)
+        if check_tie:
+            head = f.get_tensor(ck.prefix + source[_LM_HEAD])
             embed = model.get_parameter(_EMBED)
             if not torch.equal(head.to(embed.dtype), embed.data.to(head.device)):
                 raise ValueError(f"{ck.weights}: lm_head.weight and embed_tokens.weight differ, but PaliGemma ties them")
+    return fixes
 
 
 def read_norm_stats(ck: CheckpointFolder, config: Pi0Config, asset_id: str | None = None) -> NormStats | None:
@@ -194,7 +293,18 @@ def read_norm_stats(ck: CheckpointFolder, config: Pi0Config, asset_id: str | Non
 def _lerobot_stats(ck: CheckpointFolder, default_mode: str) -> NormStats | None:
     from safetensors.torch import load_file
 
+    eps = 1e-8  # LeRobot's default; the processor JSON says which
     files = sorted(ck.folder.glob("policy_preprocessor_step_*_normalizer_processor.safetensors"))
+    pre = ck.folder / "policy_preprocessor.json"
+    if pre.is_file():
+        steps = (_read_json(pre) or {}).get("steps", [])
+        norm = [st for st in steps if isinstance(st, dict) and st.get("registry_name") == "normalizer_processor"]
+        if norm:
+            eps = float(norm[0].get("config", {}).get("eps", eps))
+            if norm[0].get("state_file"):
+                files = [ck.folder / norm[0]["state_file"]]
+                if not files[0].is_file():
+                    raise FileNotFoundError(f"{pre} names {files[0].name}, which is not in the folder")
     if not files:
         return None
     if len(files) > 1:
@@ -215,7 +325,7 @@ def _lerobot_stats(ck: CheckpointFolder, default_mode: str) -> NormStats | None:
 
     data = {"state": group("observation.state."), "actions": group("action.")}
     stats = NormStats.from_openpi(data, state_mode, source=str(files[0]))  # type: ignore[arg-type]
-    return NormStats(stats.state, stats.actions, stats.mode, eps=1e-8)  # LeRobot's eps
+    return NormStats(stats.state, stats.actions, stats.mode, eps=eps, formula="lerobot")
 
 
 def save_folder(
@@ -233,11 +343,17 @@ def save_folder(
     save_file({prefix + n: t for n, t in sd.items()}, str(folder / "model.safetensors"))
     if kind == "team_vla":
         config_json: dict[str, Any] = cfg.to_dict()
+        conv = getattr(model, "conventions", None)
+        if conv is not None:
+            config_json["conventions"] = {k: v for k, v in conv.as_dict().items() if k != "assumed"}
     elif kind == "openpi":
         config_json = {"action_dim": cfg.action_dim, "action_horizon": cfg.action_horizon,
                        "paligemma_variant": "gemma_2b", "action_expert_variant": "gemma_300m", "precision": "float32"}
     elif kind == "lerobot":
+        cams = {k: {"type": "VISUAL", "shape": [3, 256, 256]} for k in list(LEROBOT_LIBERO_CAMERAS)[: cfg.num_views]}
         config_json = {"type": "pi05" if cfg.is_pi05 else "pi0", "chunk_size": cfg.action_horizon,
+                       "input_features": {**cams, "observation.state": {"type": "STATE", "shape": [8]}},
+                       "empty_cameras": max(0, cfg.num_views - len(cams)),
                        "n_action_steps": cfg.action_horizon, "tokenizer_max_length": cfg.max_token_len,
                        "normalization_mapping": {"STATE": "QUANTILES" if cfg.is_pi05 else "MEAN_STD",
                                                  "ACTION": "QUANTILES" if cfg.is_pi05 else "MEAN_STD"}}

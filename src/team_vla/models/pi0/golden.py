@@ -17,7 +17,7 @@ from torch import Tensor
 
 from team_vla.models.pi0.config import Pi0Config
 
-__all__ = ["GoldenCase", "load_golden_case", "golden_config", "VIEWS"]
+__all__ = ["GoldenCase", "LEROBOT_CASES", "LeRobotGoldenCase", "load_golden_case", "load_lerobot_case", "golden_config", "VIEWS"]
 
 #: openpi's camera slot names, in prefix order
 VIEWS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
@@ -63,3 +63,58 @@ def load_golden_case(folder: str | Path, case: str) -> GoldenCase:
     config = golden_config(meta)
     model = Pi0.random(config, seed=0, fast=False)
     return GoldenCase(case, meta, load_file(str(data_path)), config, model)
+
+
+#: the LeRobot cases of ``pi0_golden/lerobot/`` (LeRobot 0.4.4: abs, pi05; 0.6.1: rel, 061 pi05)
+LEROBOT_CASES = ("lerobot_pi0_abs", "lerobot_pi05", "lerobot_pi0_rel", "lerobot061_pi05")
+
+
+@dataclass
+class LeRobotGoldenCase:
+    """A LeRobot case: its JSON, its tensors, and LeRobot's own saved checkpoint folder."""
+
+    name: str
+    meta: dict[str, Any]
+    tensors: dict[str, Tensor]
+    folder: Path  # the checkpoint folder LeRobot wrote
+    tokenizer: Path  # the golden's small SentencePiece model
+
+    def config(self) -> Pi0Config:
+        """The small sizes the case was built with (``small_overrides``); the rest from the folder."""
+        from team_vla.models.pi0.checkpoint import config_from_folder, inspect_folder
+        from team_vla.models.pi0.config import GemmaConfig, SiglipConfig
+
+        o = self.meta["small_overrides"]
+        vocab = int(o["vocab_size"])
+        vision = {k: v for k, v in o["siglip"].items() if k != "projection_dim"}
+        base = config_from_folder(inspect_folder(self.folder))
+        return base.with_(vlm=GemmaConfig(**o["gemma_2b"], vocab_size=vocab),
+                          expert=GemmaConfig(**o["gemma_300m"], vocab_size=vocab), vision=SiglipConfig(**vision))
+
+    def load(self, **overrides: Any) -> Any:
+        from team_vla.models.pi0.model import Pi0
+
+        return Pi0.from_pretrained(self.folder, config=self.config(), dtype=torch.float32, tokenizer=self.tokenizer,
+                                   **overrides)
+
+    def frames(self) -> list[Any]:
+        """The env frames (agent view, wrist view) as uint8 H x W x 3."""
+        return [self.tensors[k][0].numpy() for k in ("raw_image_agentview_uint8", "raw_image_wrist_uint8")]
+
+    def raw_state(self) -> Any:
+        """The 8-d state after LeRobot's LIBERO env processor (eef pos, axis-angle, gripper)."""
+        return self.tensors["env_pre.observation.state"][0].double().numpy()
+
+
+def load_lerobot_case(folder: str | Path, case: str) -> LeRobotGoldenCase:
+    """``folder`` is ``pi0_golden/lerobot`` (config_<case>.json, <case>.safetensors, <case>/, tokenizer/)."""
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    paths = [folder / f"config_{case}.json", folder / f"{case}.safetensors", folder / case / "model.safetensors",
+             folder / "tokenizer" / "tokenizer.model"]
+    for p in paths:
+        if not p.is_file():
+            raise FileNotFoundError(f"LeRobot golden case {case!r}: {p} is missing")
+    meta = json.loads(paths[0].read_text())
+    return LeRobotGoldenCase(case, meta, load_file(str(paths[1])), folder / case, paths[3])

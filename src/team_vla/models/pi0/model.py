@@ -37,6 +37,7 @@ from team_vla.compress.host import CompressorHost
 from team_vla.compress.layout import Role, TokenLayout
 from team_vla.config import TeamConfig
 from team_vla.models.pi0.config import Pi0Config
+from team_vla.models.pi0.conventions import Pi0Conventions
 from team_vla.models.pi0.gemma import ExpertGemma, PrefixGemma, PrefixKV
 from team_vla.models.pi0.presets import team_preset
 from team_vla.models.pi0.precision import keeps_float32
@@ -130,6 +131,9 @@ class Pi0(CompressorHost, nn.Module):
         self._norm_stats_error = "no norm stats attached"
         self.tokenizer: Any = None
         self._tokenizer_error = "no tokenizer attached"
+        self.conventions = Pi0Conventions.openpi_libero(config.is_pi05, config.num_views)
+        self.convention_overrides: dict[str, Any] = {}
+        self.checkpoint_fixes: list[str] = []
 
     # ------------------------------------------------------------------ properties
     def tie_weights(self) -> None:
@@ -224,12 +228,19 @@ class Pi0(CompressorHost, nn.Module):
         device: str | torch.device = "cpu",
         tokenizer: str | Path | None = None,
         asset_id: str | None = None,
+        delta_actions: bool | None = None,
+        state_in_prompt: bool | None = None,
+        prompt_state_dims: int | None = None,
     ) -> "Pi0":
         """Load an openpi PyTorch, LeRobot or team-vla folder strictly and read-only.
 
         ``config`` overrides what the folder says (needed for non-released sizes). The
         tokenizer is ``tokenizer`` or ``<folder>/tokenizer.model``; without one (and without
         norm stats) the model loads and :meth:`predict_action` says what is missing.
+        The checkpoint's conventions (:mod:`.conventions`) are read from the folder;
+        ``delta_actions`` / ``state_in_prompt`` / ``prompt_state_dims`` override them (an
+        openpi folder says nothing: pi0_libero / pi05_libero defaults, with one warning when
+        the folder is not marked as LIBERO).
         """
         from team_vla.models.pi0 import checkpoint as ckpt
 
@@ -239,9 +250,14 @@ class Pi0(CompressorHost, nn.Module):
         if config is not None and not isinstance(config, Pi0Config):
             raise ValueError(f"config must be a Pi0Config or None, got {type(config).__name__}")
         cfg = config if config is not None else ckpt.config_from_folder(folder)
+        overrides = {k: v for k, v in (("delta_actions", delta_actions), ("state_in_prompt", state_in_prompt),
+                                        ("prompt_state_dims", prompt_state_dims)) if v is not None}
+        conventions = ckpt.conventions_from_folder(folder, cfg).with_overrides(overrides)
         with torch.device("meta"):
             model = cls(cfg)
-        ckpt.load_state(model, folder, dtype, torch.device(device))
+        model.checkpoint_fixes = ckpt.load_state(model, folder, dtype, torch.device(device))
+        model.conventions, model.convention_overrides = conventions, overrides
+        conventions.warn_assumptions(str(folder.folder))
         model.tie_weights()
         model.eval().requires_grad_(False)
         stats = ckpt.read_norm_stats(folder, cfg, asset_id)
@@ -478,7 +494,8 @@ class Pi0(CompressorHost, nn.Module):
         cache = self.run_prefix(images, image_masks, tokens, token_masks, instruction_mask)
         state = state.to(self.device, torch.float32)
         with Timer(self.last_stats, "expert", self.device):
-            return euler_sample(lambda x, t: self.denoise_step(cache, state, x, t), noise.to(self.device, torch.float32), steps)
+            return euler_sample(lambda x, t: self.denoise_step(cache, state, x, t), noise.to(self.device, torch.float32), steps,
+                                float64_grid=self.conventions.pipeline == "lerobot")
 
 
 def _predict_action_impl(
@@ -503,28 +520,66 @@ def _predict_action_impl(
     raw = raw[None] if raw.ndim == 1 else raw
     if raw.shape[0] != len(texts):
         raise ValueError(f"state has {raw.shape[0]} rows for {len(texts)} samples")
-    s = cfg.vision.image_size
-    images = torch.full((len(texts), cfg.num_views, 3, s, s), -1.0)
-    masks = torch.zeros(len(texts), cfg.num_views, dtype=torch.bool)
-    for b, views in enumerate(batch_frames):
-        if not 1 <= len(views) <= cfg.num_views:
-            raise ValueError(f"sample {b} has {len(views)} camera frames; pi0 takes 1 to {cfg.num_views} (LIBERO: agent, wrist)")
-        for v, frame in enumerate(views):
-            img = libero_frame(frame, s, rotate)
-            images[b, v] = torch.from_numpy(img).permute(2, 0, 1).float() / 255.0 * 2.0 - 1.0
-            masks[b, v] = True
-    tokens, token_masks, instr = model.tokenizer.encode(texts)
-    norm_state = torch.from_numpy(model.norm_stats.normalize_state(raw, cfg.action_dim))
+    conv = model.conventions
+    images, masks = _model_images(cfg, conv, batch_frames, rotate)
+    norm = model.norm_stats.normalize_state(raw, cfg.action_dim)
+    if conv.state_in_prompt:
+        from team_vla.models.pi0.lerobot import state_bins
+
+        bins = state_bins(norm[:, : conv.prompt_state_dims]).tolist()
+        tokens, token_masks, instr = model.tokenizer.encode(texts, style="state", bins=bins)
+    else:
+        tokens, token_masks, instr = model.tokenizer.encode(texts, style="lerobot_pi0" if conv.pipeline == "lerobot" else "openpi")
+    norm_state = torch.from_numpy(norm)
     actions = model.sample_actions(images, masks, tokens, token_masks, norm_state, instruction_mask=instr, generator=generator)
     out = model.norm_stats.unnormalize_actions(actions.float().cpu().numpy())
-    if not cfg.is_pi05:  # pi0_libero's extra_delta_transform: deltas back to absolute
-        out[..., :6] += raw[:, None, :6]
+    if conv.delta_actions:  # deltas back to absolute: openpi's extra_delta_transform, LeRobot's relative actions
+        mask = np.asarray(conv.delta_mask)
+        if conv.pipeline == "lerobot":  # float32, on the raw state (AbsoluteActionsProcessorStep)
+            f32 = np.float32
+            out = (out.astype(f32) + raw[:, None, :ACTION_DIM].astype(f32) * mask.astype(f32)).astype(np.float64)
+        else:
+            out[..., mask] += raw[:, None, :ACTION_DIM][..., mask]
     out = out[..., :ACTION_DIM]
     return out[0] if single else out
 
 
-def euler_sample(velocity: Any, noise: Tensor, num_steps: int) -> Tensor:
-    """openpi's loop: ``t = 1``, ``dt = -1/n`` in float32, ``x += dt * v`` while ``t >= -dt/2``."""
+def _model_images(
+    cfg: Pi0Config, conv: Pi0Conventions, batch_frames: list[list[Any]], rotate: bool
+) -> tuple[Tensor, Tensor]:
+    """(B, V, 3, S, S) images in [-1, 1] and (B, V) masks: slot i shows frame ``conv.camera_frames[i]``."""
+    s = cfg.vision.image_size
+    images = torch.full((len(batch_frames), cfg.num_views, 3, s, s), -1.0)
+    masks = torch.zeros(len(batch_frames), cfg.num_views, dtype=torch.bool)
+    for b, views in enumerate(batch_frames):
+        if not 1 <= len(views) <= cfg.num_views:
+            raise ValueError(f"sample {b} has {len(views)} camera frames; pi0 takes 1 to {cfg.num_views} (LIBERO: agent, wrist)")
+        for slot, index in enumerate(conv.camera_frames):
+            if index is None or index >= len(views):
+                continue  # an empty camera: -1 image, masked
+            if conv.pipeline == "lerobot":
+                from team_vla.models.pi0.lerobot import frame_to_model_image
+
+                images[b, slot] = frame_to_model_image(views[index], s, conv.resize_pad, rotate)
+            else:
+                img = libero_frame(views[index], s, rotate)
+                images[b, slot] = torch.from_numpy(img).permute(2, 0, 1).float() / 255.0 * 2.0 - 1.0
+            masks[b, slot] = True
+    return images, masks
+
+
+def euler_sample(velocity: Any, noise: Tensor, num_steps: int, float64_grid: bool = False) -> Tensor:
+    """openpi's loop: ``t = 1``, ``dt = -1/n`` in float32, ``x += dt * v`` while ``t >= -dt/2``.
+
+    ``float64_grid``: LeRobot's loop, ``t = 1 + k * dt`` computed in float64 for k < n, then
+    cast to float32 (``0.80000001`` where openpi's accumulated time is ``0.79999995``).
+    """
+    if float64_grid:
+        x, step = noise, -1.0 / num_steps
+        for k in range(num_steps):
+            t64 = torch.tensor(1.0 + k * step, dtype=torch.float32, device=noise.device)
+            x = x + step * velocity(x, t64.expand(noise.shape[0]))
+        return x
     dt = torch.tensor(-1.0 / num_steps, dtype=torch.float32, device=noise.device)
     t = torch.tensor(1.0, dtype=torch.float32, device=noise.device)
     x = noise

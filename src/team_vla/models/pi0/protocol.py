@@ -67,6 +67,7 @@ class NormStats:
     actions: dict[str, np.ndarray]
     mode: NormMode
     eps: float = 1e-6
+    formula: Literal["openpi", "lerobot"] = "openpi"  # LeRobot: eps 1e-8 and its own formulas (.lerobot)
 
     @classmethod
     def from_openpi(cls, data: Mapping[str, Any], mode: NormMode, source: str = "norm_stats.json") -> "NormStats":
@@ -87,7 +88,11 @@ class NormStats:
         if s.ndim != 2 or s.shape[1] != STATE_DIM:
             raise ValueError(f"state must be ({STATE_DIM},) or (B, {STATE_DIM}) (eef pos, axis-angle, gripper), got {s.shape}")
         st = self.state
-        if self.mode == "zscore":
+        if self.formula == "lerobot":
+            from team_vla.models.pi0.lerobot import normalize
+
+            n = normalize(s, st, self.mode, self.eps, STATE_DIM)
+        elif self.mode == "zscore":
             n = (s - st["mean"][:STATE_DIM]) / (st["std"][:STATE_DIM] + self.eps)
         else:
             lo, hi = st["q01"][:STATE_DIM], st["q99"][:STATE_DIM]
@@ -98,8 +103,12 @@ class NormStats:
 
     def unnormalize_actions(self, actions: np.ndarray) -> np.ndarray:
         """(B, H, >= 7) normalised -> (B, H, 7) float64 in dataset units."""
-        a = np.asarray(actions, dtype=np.float64)[..., :ACTION_DIM]
         st = self.actions
+        if self.formula == "lerobot":
+            from team_vla.models.pi0.lerobot import unnormalize
+
+            return unnormalize(actions, st, self.mode, self.eps, ACTION_DIM).astype(np.float64)
+        a = np.asarray(actions, dtype=np.float64)[..., :ACTION_DIM]
         if self.mode == "zscore":
             return a * (st["std"][:ACTION_DIM] + self.eps) + st["mean"][:ACTION_DIM]
         lo, hi = st["q01"][:ACTION_DIM], st["q99"][:ACTION_DIM]

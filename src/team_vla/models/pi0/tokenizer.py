@@ -15,7 +15,12 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["Pi0Tokenizer", "clean_prompt", "PALIGEMMA_TOKENIZER_SHA256"]
+__all__ = ["Pi0Tokenizer", "clean_prompt", "format_prompt", "PROMPT_STYLES", "PALIGEMMA_TOKENIZER_SHA256"]
+
+#: ``openpi``: BOS + encode(cleaned text) + encode("\\n") (openpi pi0 / pi05_libero);
+#: ``lerobot_pi0``: BOS + encode(text + "\\n"), uncleaned, one call (LeRobot ``Pi0NewLineProcessor``);
+#: ``state``: BOS + encode("Task: {cleaned}, State: {bins};\\nAction: ") (pi0.5 with the state in the prompt).
+PROMPT_STYLES = ("openpi", "lerobot_pi0", "state")
 
 PALIGEMMA_TOKENIZER_SHA256 = "8986bb4f423f07f8c7f70d0dbe3526fb2316056c17bae71b1ea975e77a168fc6"
 
@@ -24,6 +29,30 @@ def clean_prompt(text: str) -> str:
     if not isinstance(text, str):
         raise ValueError(f"instruction must be a str, got {type(text).__name__}")
     return text.strip().replace("_", " ").replace("\n", " ")
+
+
+def format_prompt(text: str, style: str, bins: list[int] | None = None) -> tuple[str, tuple[int, int]]:
+    """The string one encode call gets for ``lerobot_pi0`` / ``state`` prompts, and the
+    character span of the task text in it (its tokens get the ``INSTRUCTION`` role)."""
+    if not isinstance(text, str):
+        raise ValueError(f"instruction must be a str, got {type(text).__name__}")
+    if style == "lerobot_pi0":
+        return (text if text.endswith("\n") else text + "\n"), (0, len(text.rstrip("\n")))
+    if style == "state":
+        if bins is None:
+            raise ValueError("the state prompt needs the discretised state (bins)")
+        cleaned = clean_prompt(text)
+        head = "Task: "
+        state = " ".join(str(int(b)) for b in bins)
+        return f"{head}{cleaned}, State: {state};\nAction: ", (len(head), len(head) + len(cleaned))
+    raise ValueError(f"prompt style must be one of {PROMPT_STYLES[1:]} here, got {style!r}")
+
+
+def _check_style(style: str, n: int, bins: list[list[int]] | None) -> None:
+    if style not in PROMPT_STYLES:
+        raise ValueError(f"prompt style must be one of {PROMPT_STYLES}, got {style!r}")
+    if style == "state" and (bins is None or len(bins) != n):
+        raise ValueError(f"the state prompt needs one row of state bins per instruction ({n})")
 
 
 class Pi0Tokenizer:
@@ -52,19 +81,33 @@ class Pi0Tokenizer:
     def vocab_size(self) -> int:
         return int(self._sp.vocab_size())
 
-    def encode(self, instructions: list[str]) -> tuple[Tensor, Tensor, Tensor]:
-        """``(tokens, token_masks, instruction_mask)``, each (B, max_token_len).
+    def _encode_one(self, prompt: str, span: tuple[int, int]) -> tuple[list[int], list[bool]]:
+        """BOS + one encode call; a piece is task text if its bytes overlap the span's."""
+        lo, hi = (len(prompt[: i].encode("utf-8")) for i in span)
+        pieces = self._sp.encode(prompt, out_type="proto").pieces
+        return [self._sp.bos_id()] + [p.id for p in pieces], [False] + [p.begin < hi and p.end > lo for p in pieces]
 
-        ``instruction_mask`` is True on the task-text ids (not BOS, not the closing ``"\\n"``).
+    def encode(
+        self, instructions: list[str], style: str = "openpi", bins: list[list[int]] | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``(tokens, token_masks, instruction_mask)``, each (B, max_token_len), right-padded with 0.
+
+        ``style``: one of :data:`PROMPT_STYLES`; ``bins``: the discretised state per sample
+        (``state`` style). ``instruction_mask`` is True on the task-text ids (not BOS, not the
+        closing ``"\\n"``, not the template words).
         """
         n = len(instructions)
+        _check_style(style, n, bins)
         tokens = torch.zeros(n, self.max_token_len, dtype=torch.long)
         masks = torch.zeros(n, self.max_token_len, dtype=torch.bool)
         instr = torch.zeros(n, self.max_token_len, dtype=torch.bool)
         for b, text in enumerate(instructions):
-            body = self._sp.encode(clean_prompt(text))
-            ids = [self._sp.bos_id()] + body + list(self.newline)
-            is_text = [False] + [True] * len(body) + [False] * len(self.newline)
+            if style == "openpi":
+                body = self._sp.encode(clean_prompt(text))
+                ids = [self._sp.bos_id()] + body + list(self.newline)
+                is_text = [False] + [True] * len(body) + [False] * len(self.newline)
+            else:
+                ids, is_text = self._encode_one(*format_prompt(text, style, bins[b] if bins is not None else None))
             ids, is_text = ids[: self.max_token_len], is_text[: self.max_token_len]
             tokens[b, : len(ids)] = torch.tensor(ids)
             masks[b, : len(ids)] = True
@@ -89,17 +132,30 @@ class SyntheticTokenizer:
     def vocab_size(self) -> int:
         return self._vocab
 
-    def encode(self, instructions: list[str]) -> tuple[Tensor, Tensor, Tensor]:
+    def _word(self, w: str) -> int:
         import zlib
 
+        return 109 + zlib.crc32(w.encode()) % (self._vocab - 109)
+
+    def encode(
+        self, instructions: list[str], style: str = "openpi", bins: list[list[int]] | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         n = len(instructions)
+        _check_style(style, n, bins)
         tokens = torch.zeros(n, self.max_token_len, dtype=torch.long)
         masks = torch.zeros_like(tokens, dtype=torch.bool)
         instr = torch.zeros_like(masks)
         for b, text in enumerate(instructions):
-            body = [109 + zlib.crc32(w.encode()) % (self._vocab - 109) for w in clean_prompt(text).split()]
-            ids = ([2] + body + self.newline)[: self.max_token_len]
+            words = (clean_prompt(text) if style != "lerobot_pi0" else text).split()
+            body = [self._word(w) for w in words]
+            if style == "state":
+                head = [self._word("Task:")]
+                tail = [self._word(str(int(v))) for v in bins[b]] + self.newline + [self._word("Action:")]  # type: ignore[index]
+                ids, is_text = [2] + head + body + tail, [False] * (1 + len(head)) + [True] * len(body) + [False] * len(tail)
+            else:
+                ids, is_text = [2] + body + self.newline, [False] + [True] * len(body) + [False]
+            ids, is_text = ids[: self.max_token_len], is_text[: self.max_token_len]
             tokens[b, : len(ids)] = torch.tensor(ids)
             masks[b, : len(ids)] = True
-            instr[b, 1 : min(1 + len(body), self.max_token_len)] = True
+            instr[b, : len(ids)] = torch.tensor(is_text)
         return tokens, masks, instr
