@@ -10,12 +10,20 @@ computed, as openpi does) and vs the drop alone, analytic FLOPs at the token cou
 and the method's own time. Peers (FastV, ToMe) come from ``team_vla.methods`` where present.
 
     python benchmarks/pi0_speedup.py --json results/pi0_speedup.json        # full pi0, bf16
+    python benchmarks/pi0_speedup.py --dtype float32 --depth 6 --vision-depth 9   # full width, a third of the layers
     python benchmarks/pi0_speedup.py --config tiny --repeats 2               # smoke run
+
+``--depth`` / ``--vision-depth`` keep every width and shrink only the layer counts (both Gemmas
+share the depth: the expert reads the prefix K/V layer by layer); on a CPU without native
+bf16 (bf16 matmuls ~8x slower than float32) and little memory this is the way to measure the
+full width. Noise: every per-round sample, the per-round ratios' min / max, and the load
+average around each round are written to the JSON and printed.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from typing import Any
@@ -23,6 +31,7 @@ from typing import Any
 import torch
 
 from team_vla import TeamConfig, compress
+from team_vla.bench.pi0_flops import pi0_analytic_flops
 from team_vla.bench.timing import environment, write_json
 from team_vla.compress import Compressor
 from team_vla.models.pi0 import Pi0, Pi0Config
@@ -78,23 +87,31 @@ def configs(model: Pi0) -> dict[str, tuple[Any, bool]]:
     return out
 
 
-def analytic_flops(model: Pi0, prefix_lens: list[int], views: int) -> dict[str, float]:
-    """Multiply-adds x 2 of SigLIP (``views`` images), the prefix at the lengths that ran, and 10 expert steps."""
-    c = model.config
-    vis, v, e = c.vision, c.vlm, c.expert
-    p = vis.num_patches
-    siglip_layer = 2 * p * (4 * vis.hidden_size**2 + 2 * vis.hidden_size * vis.intermediate_size) + 4 * p * p * vis.hidden_size
-    siglip = views * (vis.num_hidden_layers * siglip_layer + 2 * p * vis.hidden_size * v.width)
+def analytic_flops(model: Pi0, seq: list[int], keys: list[int], mlp: list[int], views: int) -> dict[str, float]:
+    """The library's pi0 FLOPs model (:mod:`team_vla.bench.pi0_flops`: SigLIP on ``views``
+    images, the prefix at the positions computed, its last layer K/V only, 10 expert steps over
+    each layer's keys)."""
+    f = pi0_analytic_flops(model.config, views, seq, keys, mlp)
+    return {"siglip": f.vision + f.projector, "prefix": f.backbone, "expert_10_steps": f.head, "total": f.total}
 
-    def linear(g, s):
-        return 2 * s * (g.width * g.num_heads * g.head_dim * 2 + 2 * g.width * g.num_kv_heads * g.head_dim + 3 * g.width * g.mlp_dim)
 
-    prefix = sum(linear(v, s) + 4 * s * s * v.num_heads * v.head_dim for s in prefix_lens)
-    ls = c.suffix_len
-    expert_step = sum(linear(e, ls) + 4 * ls * (s + ls) * e.num_heads * e.head_dim for s in prefix_lens)
-    steps = c.num_steps
-    return {"siglip": float(siglip), "prefix": float(prefix), "expert_10_steps": float(steps * expert_step),
-            "total": float(siglip + prefix + steps * expert_step)}
+def shrink_depth(cfg: Pi0Config, depth: int | None, vision_depth: int | None) -> Pi0Config:
+    """The same widths with fewer layers (both Gemmas share ``depth``)."""
+    from dataclasses import replace
+
+    if depth is not None:
+        if depth < 1:
+            raise SystemExit(f"--depth must be >= 1, got {depth}")
+        cfg = cfg.with_(vlm=replace(cfg.vlm, depth=depth), expert=replace(cfg.expert, depth=depth))
+    if vision_depth is not None:
+        if vision_depth < 1:
+            raise SystemExit(f"--vision-depth must be >= 1, got {vision_depth}")
+        cfg = cfg.with_(vision=replace(cfg.vision, num_hidden_layers=vision_depth))
+    return cfg
+
+
+def spread(values: list[float]) -> dict[str, float]:
+    return {"min": min(values), "median": statistics.median(values), "max": max(values)}
 
 
 def main() -> None:
@@ -103,8 +120,11 @@ def main() -> None:
     parser.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", default=None)
+    parser.add_argument("--depth", type=int, default=None, help="Gemma layers (VLM and expert); default the config's")
+    parser.add_argument("--vision-depth", type=int, default=None, help="SigLIP layers; default the config's")
     args = parser.parse_args()
     cfg = {"full": Pi0Config.pi0(), "pi05": Pi0Config.pi05(), "tiny": Pi0Config.tiny()}[args.config]
+    cfg = shrink_depth(cfg, args.depth, args.vision_depth)
     dtype = torch.bfloat16 if args.dtype == "bfloat16" else torch.float32
     t0 = time.perf_counter()
     model = Pi0.random(cfg, seed=0, dtype=dtype)
@@ -114,7 +134,9 @@ def main() -> None:
     names = configs(model)
     samples: dict[str, dict[str, list[float]]] = {n: {"prefix": [], "total": []} for n in names}
     info: dict[str, dict[str, Any]] = {}
+    load: list[dict[str, Any]] = []
     for rnd in range(args.repeats + 1):  # round 0 warms up
+        load.append({"round": rnd, "loadavg_1m_before": os.getloadavg()[0], "time": time.strftime("%H:%M:%S")})
         for name, (method, drop) in names.items():
             compress(model, method)
             model.config = cfg.with_(drop_masked_slots=drop)
@@ -129,10 +151,14 @@ def main() -> None:
                     stats = model.last_stats
             if rnd == 0:
                 lens = [kv.key.shape[2] for kv in cache.kv]  # positions computed (padding included)
+                # tokens each MLP ran on, counted like the positions (0: K/V only)
+                mlp = [0 if m[0] == 0 else n - (sq[0] - m[0])
+                       for n, sq, m in zip(lens, stats.seq_len_per_layer, stats.mlp_len_per_layer)]
                 views = 3 if not drop else 2
                 info[name] = {
                     "prefix_len_per_layer": lens,
-                    "flops": analytic_flops(model, lens, views),
+                    "mlp_len_per_layer": mlp,
+                    "flops": analytic_flops(model, lens, lens, mlp, views),
                     "method_ms": {k: v for k, v in stats.timings_ms.items() if k in ("stage1", "stage2") or k.startswith(("fastv", "tome"))},
                     "method": type(model.compressor).__name__,
                 }
@@ -152,6 +178,9 @@ def main() -> None:
         paired_drop = [b / t for b, t in zip(drop["total"], s["total"])]
         fl = info[name]["flops"]["total"]
         rows[name] = {
+            "e2e_speedup_vs_openpi_layout_per_round": spread(paired),
+            "prefix_speedup_vs_openpi_layout_per_round": spread(paired_prefix),
+            "e2e_ms_per_round": spread([t * 1e3 for t in s["total"]]),
             "prefix_ms_median": pm * 1e3, "sample_actions_ms_median": tm * 1e3,
             "prefix_speedup_vs_openpi_layout": statistics.median(paired_prefix),
             "e2e_speedup_vs_openpi_layout": statistics.median(paired),
@@ -163,10 +192,16 @@ def main() -> None:
         print(f"{name:28s} {pm * 1e3:10.0f} {tm * 1e3:10.0f} {rows[name]['prefix_speedup_vs_openpi_layout']:9.2f} "
               f"{rows[name]['e2e_speedup_vs_openpi_layout']:7.2f} {rows[name]['e2e_speedup_vs_drop']:10.2f} "
               f"{fl / 1e9:8.0f} {rows[name]['flops_speedup_vs_openpi_layout']:8.2f} {lens[0]:>7d}/{lens[-1]:<6d}")
+        print(f"{'':28s} per-round e2e x min/max {min(paired):.2f}/{max(paired):.2f}, prefix x "
+              f"{min(paired_prefix):.2f}/{max(paired_prefix):.2f}, e2e ms min/max {min(s['total']) * 1e3:.0f}/"
+              f"{max(s['total']) * 1e3:.0f}")
         if info[name]["method_ms"]:
             print(f"{'':28s} method's own time (warm-up round): {info[name]['method_ms']}")
+    print("load average (1 min) before each round:", [round(r["loadavg_1m_before"], 2) for r in load])
     write_json(args.json, {"benchmark": "pi0_speedup", "config": args.config, "dtype": args.dtype,
-                           "repeats": args.repeats, "params": n_params, "results": rows, "environment": environment()})
+                           "depth": cfg.vlm.depth, "vision_depth": cfg.vision.num_hidden_layers,
+                           "repeats": args.repeats, "params": n_params, "results": rows, "load": load,
+                           "environment": environment()})
 
 
 if __name__ == "__main__":

@@ -191,7 +191,7 @@ def test_report_shows_what_the_kept_tokens_cost_at_7b(tmp_path: Path) -> None:
     assert by_method["tome"]["flops_percent_7b"] is None
     text = format_report(summary)
     assert f"FLOPs at the real 7B shape for these kept tokens: {expected:.1f} % of the full model" in text
-    assert "FLOPs % @7B" in text and "100.0" in text
+    assert "FLOPs %" in text and "100.0" in text
 
 
 def _check_png(path: Path) -> None:

@@ -167,13 +167,68 @@ def seven_b_visual_tokens() -> int:
     return model.config.num_images * model.vision_backbone.patches_per_image
 
 
+def pi0_family_of(model_id: str) -> str | None:
+    """``pi0`` / ``pi05`` for a stored pi0-family run (``[pi0;...]``, ``[pi05;...]`` or a random
+    pi0 model), else None (an older checkpoint run tagged only ``[openpi-libero]`` says neither)."""
+    if "[pi05;" in model_id or model_id.startswith("random:pi05"):
+        return "pi05"
+    if "[pi0;" in model_id or model_id.startswith("random:pi0"):
+        return "pi0"
+    return None
+
+
+@functools.lru_cache(maxsize=2)
+def pi0_full_model(family: str) -> Any:
+    """pi0 (``pi0_libero``'s shape) or pi0.5 (``pi05_libero``'s) at full size on the meta device."""
+    from team_vla.bench.pi0_flops import pi0_meta_model
+    from team_vla.models.pi0 import Pi0Config
+
+    return pi0_meta_model(Pi0Config.pi05() if family == "pi05" else Pi0Config.pi0())
+
+
+def pi0_flops_percent(family: str, method: str, config: dict[str, Any], kept_stage1: float | None,
+                      layer_lengths: dict[str, Any] | None) -> float | None:
+    """FLOPs % of the full pi0 / pi0.5 (3.5 B, LIBERO shape: horizon 50 / 10, 10 steps) that a
+    pi0-family run's measured per-layer prefix lengths cost, vs the uncompressed model (masked
+    camera slot dropped, which is exact); SigLIP on the valid views, the prefix, the expert's
+    steps over the compressed keys and TEAM's own matmuls included. None without measured lengths
+    of the real depth (18)."""
+    from team_vla.bench.pi0_flops import pi0_trace_flops
+
+    model = pi0_full_model(family)
+    depth = model.config.vlm.depth
+    if kept_stage1 is None or not layer_lengths or len(layer_lengths.get("seq") or ()) != depth:
+        return None
+    visual_in = layer_lengths.get("visual_in")
+    patches = model.config.vision.num_patches
+    per_view = None if visual_in is None else float(visual_in) / patches
+    if per_view is None or per_view <= 0 or abs(per_view - round(per_view)) > 1e-6:
+        return None  # no record of the views SigLIP ran on
+    views = int(round(per_view))
+    seq = [int(round(x)) for x in layer_lengths["seq"]]
+    kv = [int(round(x)) for x in layer_lengths.get("kv") or layer_lengths["seq"]]
+    mlp = [int(round(x)) for x in layer_lengths["mlp"]] if layer_lengths.get("mlp") else None  # None: last K/V only
+    non_visual = float(layer_lengths["seq"][0]) - kept_stage1
+    if non_visual < 0:
+        raise ValueError(f"layer 0 holds {layer_lengths['seq'][0]} tokens, fewer than the {kept_stage1} visual ones kept")
+    full_len = int(round(non_visual + float(visual_in)))
+    full = pi0_trace_flops(model, [full_len] * depth, views=views)
+    flops = pi0_trace_flops(model, seq, kv_len_per_layer=kv, mlp_len_per_layer=mlp, views=views)
+    if method == "team":
+        text = max(0, int(round(non_visual)) - 2)  # the prompt without BOS and the closing "\n"
+        flops.method = team_method_flops(text, int(round(float(visual_in))), int(round(kept_stage1)),
+                                         config.get("merge_budget"), text, model.config.vlm.width)
+    return 100.0 * flops.total / full.total
+
+
 def run_depth_of(model_id: str) -> int | None:
     """Backbone depth of a stored run's OpenVLA-OFT model, or None if it is not one.
 
     ``random:tiny:seed=S`` is the tiny preset (2 layers) unless it carries ``:layers=N``;
-    a checkpoint folder is the 7B (32); pi0 runs (``[openpi-libero]``) are another model.
+    a checkpoint folder is the 7B (32); pi0 runs (``[openpi-libero]``, ``[pi0;...]``,
+    ``[pi05;...]``) are another model.
     """
-    if "[openpi-libero]" in model_id or model_id.startswith("random:pi0"):
+    if "[openpi-libero]" in model_id or pi0_family_of(model_id) is not None:
         return None
     if model_id.startswith("random:"):
         for part in model_id.split("[")[0].split(":"):
@@ -202,6 +257,9 @@ def run_flops_percent(method: str, config: dict[str, Any], model_id: str, kept_s
     model produced another number of visual tokens than the 7B's 512 (another camera
     layout) gets None: the 2-view 7B would price it wrongly.
     """
+    family = pi0_family_of(model_id)
+    if family is not None:
+        return pi0_flops_percent(family, method, config, kept_stage1, layer_lengths)
     depth = run_depth_of(model_id)
     if depth is None:
         return None

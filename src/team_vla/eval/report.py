@@ -176,7 +176,7 @@ def _method_label(run: dict[str, Any]) -> str:
 
 _COMPARISON_HEADER = (
     "suite", "method", "model", "max_steps", "episodes", "errors", "SR %", "lat mean ms", "p50", "p90", "tok s1",
-    "tok s2", "FLOPs % @7B",
+    "tok s2", "FLOPs %",
 )
 _HEADER = ("task", "name", "episodes", "success", "errors", "SR %", "lat mean", "p50", "p90 ms", "tok s1", "tok s2")
 
@@ -211,9 +211,16 @@ def _table(rows: list[tuple[str, ...]], right: set[int]) -> list[str]:
 
 
 def _flops_text(run: dict[str, Any]) -> str:
-    from team_vla.bench.projection import uses_measured_lengths
+    from team_vla.bench.projection import pi0_family_of, uses_measured_lengths
 
     value = run.get("flops_percent_7b")
+    family = pi0_family_of(run["model_id"])
+    if family is not None:
+        shape = "pi0.5 (pi05_libero)" if family == "pi05" else "pi0 (pi0_libero)"
+        if value is None:
+            return f"- (no per-layer lengths at the {shape} depth of 18 layers were stored)"
+        return (f"{value:.1f} % of the full {shape}, 3.5 B: SigLIP per valid view, the prefix and the expert's "
+                "10 steps over the kept keys, from each layer's measured token counts")
     if value is not None:
         measured = uses_measured_lengths(run["model_id"], run.get("layer_lengths"))
         source = "from each layer's measured token counts" if measured else "from the kept counts"
@@ -223,6 +230,8 @@ def _flops_text(run: dict[str, Any]) -> str:
 
 def format_report(summary: dict[str, Any], name_width: int = 48) -> str:
     """Human-readable tables: one per run, then a one-line-per-run comparison."""
+    from team_vla.bench.projection import pi0_family_of
+
     if not summary["runs"]:
         return f"no runs in {summary['database']}"
     lines: list[str] = []
@@ -244,7 +253,8 @@ def format_report(summary: dict[str, Any], name_width: int = 48) -> str:
             rows.append(_row(str(t["task_id"]), name, t))
         rows.append(_row("all", run["suite"], run["suite_total"]))
         lines.extend(_table(rows, right))
-        lines.append(f"FLOPs at the real 7B shape for these kept tokens: {_flops_text(run)}")
+        shape = "pi0" if pi0_family_of(run["model_id"]) else "7B"
+        lines.append(f"FLOPs at the real {shape} shape for these kept tokens: {_flops_text(run)}")
         if run["unfinished_episodes"]:
             lines.append(f"({run['unfinished_episodes']} episode(s) started but not finished: rerun to complete)")
         for err in run["errors"]:
