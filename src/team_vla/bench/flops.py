@@ -14,12 +14,13 @@ FLOPs come out of the same function.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import nn
-from torch.utils.flop_counter import FlopCounterMode
+
+from team_vla.bench.stage_flops import StageFlops, count_flops, per_sample  # noqa: F401  (StageFlops, count_flops: public here too)
 
 
 @dataclass(frozen=True)
@@ -33,32 +34,6 @@ class TowerDims:
     patches: int
     patch_size: int
     in_chans: int = 3
-
-
-@dataclass
-class StageFlops:
-    """FLOPs per stage of one forward pass (batch 1)."""
-
-    vision: float = 0.0
-    projector: float = 0.0
-    proprio: float = 0.0
-    backbone_layers: list[float] = field(default_factory=list)
-    head: float = 0.0
-    method: float = 0.0  # the compression method's own matmuls (see team_method_flops)
-
-    @property
-    def backbone(self) -> float:
-        return float(sum(self.backbone_layers))
-
-    @property
-    def total(self) -> float:
-        return self.vision + self.projector + self.proprio + self.backbone + self.head + self.method
-
-    def as_dict(self) -> dict[str, Any]:
-        out = asdict(self)
-        out["backbone"] = self.backbone
-        out["total"] = self.total
-        return out
 
 
 # ----------------------------------------------------------------------------- closed forms
@@ -163,14 +138,6 @@ def analytic_flops(
 
 
 # ----------------------------------------------------------------------------- counted
-def count_flops(module: nn.Module, *inputs: Any, **kwargs: Any) -> float:
-    """FLOPs of ``module(*inputs, **kwargs)`` as counted by FlopCounterMode."""
-    counter = FlopCounterMode(display=False)
-    with torch.no_grad(), counter:
-        module(*inputs, **kwargs)
-    return float(counter.get_total_flops())
-
-
 def token_counts(
     full_len: int, visual_full: int, kept_stage1: int, merge_budget: int | None, merge_layer: int, num_layers: int
 ) -> list[int]:
@@ -217,20 +184,6 @@ def oft_analytic_flops(
     )
 
 
-def _per_sample(rows: list[list[int]] | list[int], sample: int, name: str) -> list[int]:
-    lengths: list[int] = []
-    for row in rows:
-        if isinstance(row, (list, tuple)):
-            if not 0 <= sample < len(row):
-                raise ValueError(f"sample must be in [0, {len(row) - 1}], got {sample}")
-            lengths.append(int(row[sample]))
-        else:
-            lengths.append(int(row))
-    if any(n < 0 for n in lengths):
-        raise ValueError(f"{name} must be >= 0, got {lengths}")
-    return lengths
-
-
 def trace_flops(
     model: nn.Module,
     seq_len_per_layer: list[list[int]] | list[int],
@@ -265,7 +218,7 @@ def trace_flops(
             return None
         if len(rows) != depth:
             raise ValueError(f"{name} needs {depth} entries (one per layer), got {len(rows)}")
-        return _per_sample(rows, sample, what)
+        return per_sample(rows, sample, what)
 
     lengths = series(seq_len_per_layer, "seq_len_per_layer", "sequence lengths")
     if lengths is None:

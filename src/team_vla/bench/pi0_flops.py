@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from team_vla.bench.flops import StageFlops, count_flops
+from team_vla.bench.stage_flops import StageFlops, count_flops, per_sample
 
 __all__ = ["pi0_analytic_flops", "pi0_counted_flops", "pi0_trace_flops", "pi0_meta_model", "is_pi0"]
 
@@ -119,10 +119,8 @@ def pi0_trace_flops(
 ) -> StageFlops:
     """:func:`pi0_analytic_flops` from a query's recorded trace (``model.last_stats``:
     ``[layer][sample]`` or one sample's list); ``views`` = valid camera views (LIBERO: 2)."""
-    from team_vla.bench.flops import _per_sample
-
     def one(rows: Any, what: str) -> list[int] | None:
-        return _per_sample(rows, sample, what) if rows else None
+        return per_sample(rows, sample, what) if rows else None
 
     lengths = one(seq_len_per_layer, "sequence lengths")
     if lengths is None:
@@ -179,6 +177,7 @@ def pi0_counted_flops(
 
 
 def _count(fn: Any, *args: Any) -> float:
+    """FLOPs of ``fn(*args)`` (a function, not a module: ``count_flops`` calls modules)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     counter = FlopCounterMode(display=False)
