@@ -94,6 +94,66 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
 
 
+# ---------------------------------------------------------------------- original OpenVLA
+def openvla_golden_path() -> Path:
+    """``$TEAM_VLA_OPENVLA_GOLDEN_DIR``, else ``<repo>/../shared/reference/openvla_golden``."""
+    env = os.environ.get("TEAM_VLA_OPENVLA_GOLDEN_DIR")
+    return Path(env) if env else reference_path("openvla_golden")
+
+
+@pytest.fixture(scope="session")
+def openvla_golden_dir() -> Path:
+    """The OpenVLA golden folder; a test that needs it fails (never skips) when it is missing."""
+    path = openvla_golden_path()
+    if not (path / "README.md").is_file():
+        pytest.fail(
+            f"OpenVLA golden data not found at {path}: put shared/ beside the repository or set "
+            "TEAM_VLA_OPENVLA_GOLDEN_DIR",
+            pytrace=False,
+        )
+    return path
+
+
+def write_openvla_case(golden: Path, case: str, folder: Path) -> Path:
+    """A golden case's recipe weights (the action rows of ``lm_head`` scaled as its config
+    says) as an official OpenVLA folder: sharded safetensors, config.json, statistics."""
+    import torch
+
+    from team_vla.models.openvla_oft.recipe import write_official_checkpoint
+
+    cfg = json.loads((golden / f"config_{case}.json").read_text())
+    scale = cfg.get("lm_head_action_rows_scale")
+
+    def adjust(name: str, t: "torch.Tensor") -> "torch.Tensor":
+        if scale and name == "language_model.lm_head.weight":
+            t = t.clone()
+            t[scale["rows"][0] : scale["rows"][1]] *= scale["factor"]
+        return t
+
+    return write_official_checkpoint(
+        folder,
+        cfg["state_dict"],
+        json.loads((golden / f"checkpoint_config_{case}.json").read_text()),
+        json.loads((golden / "norm_stats.json").read_text()),
+        shards=2,
+        heads=False,
+        adjust=adjust,
+    )
+
+
+@pytest.fixture(scope="session")
+def openvla_case(openvla_golden_dir: Path, tmp_path_factory: pytest.TempPathFactory):
+    """``case -> folder``: the golden case written once per session as an official folder."""
+    folders: dict[str, Path] = {}
+
+    def get(case: str) -> Path:
+        if case not in folders:
+            folders[case] = write_openvla_case(openvla_golden_dir, case, tmp_path_factory.mktemp(f"openvla_{case}"))
+        return folders[case]
+
+    return get
+
+
 # ---------------------------------------------------------------------- hypothesis profiles
 # The default run stays fast; CI adds a pass with ``--hypothesis-profile=deep`` (>= 1000
 # examples per property). Tests set no max_examples of their own, so the profile decides.

@@ -14,7 +14,7 @@ from team_vla.config import TeamConfig
 
 __version__ = "0.1.0"
 
-__all__ = ["TeamConfig", "TeamCompressor", "compress", "compressed", "OpenVLAOFT", "Pi0", "methods", "__version__"]
+__all__ = ["TeamConfig", "TeamCompressor", "compress", "compressed", "OpenVLA", "OpenVLAConfig", "OpenVLAOFT", "Pi0", "methods", "__version__"]
 
 
 def __getattr__(name: str) -> Any:
@@ -23,6 +23,10 @@ def __getattr__(name: str) -> Any:
         from team_vla.models.openvla_oft import OpenVLAOFT
 
         return OpenVLAOFT
+    if name in ("OpenVLA", "OpenVLAConfig"):
+        from team_vla.models import openvla
+
+        return getattr(openvla, name)
     if name == "methods":  # the method registry: team_vla.methods.available()
         import importlib
 

@@ -135,6 +135,9 @@ class CompressionStats:
     #: [layer][sample] tokens each layer's MLP ran on (= seq_len_per_layer unless the method
     #: changed the sequence between the layer's attention and its MLP; 0 for a skipped layer)
     mlp_len_per_layer: list[list[int]] = field(default_factory=list)
+    #: [layer][sample] prefill keys each autoregressive decode step reads from that layer's
+    #: KV cache (the original OpenVLA; 0 for a skipped layer, empty for one-pass models)
+    decode_kv_len_per_layer: list[list[int]] = field(default_factory=list)
     #: [sample] bytes the method holds between queries of an episode (frames, caches, maps)
     state_bytes: list[int] = field(default_factory=list)
     #: method-specific per-forward facts, JSON-friendly (e.g. a temporal method's mode)
@@ -149,6 +152,7 @@ class CompressionStats:
             "kv_len_per_layer": self.kv_len_per_layer,
             "kv_reused_per_layer": self.kv_reused_per_layer,
             "mlp_len_per_layer": self.mlp_len_per_layer,
+            "decode_kv_len_per_layer": self.decode_kv_len_per_layer,
             "state_bytes": self.state_bytes,
             "info": dict(self.info),
             "timings_ms": dict(self.timings_ms),

@@ -1,4 +1,4 @@
-"""The Llama-2 backbone of OpenVLA-OFT with bidirectional attention, as an explicit loop.
+"""The Llama-2 backbone of OpenVLA-OFT (bidirectional) and OpenVLA (causal), as an explicit loop.
 
 Why our own decoder layer (about 80 lines) instead of ``transformers``' ``LlamaDecoderLayer``:
 
@@ -21,11 +21,18 @@ layer ``before_layer`` -> (mask and RoPE re-derived from the returned state) -> 
 ``transform_kv`` / explicit probabilities where asked) -> ``after_attention``; then ``end``
 and the final RMSNorm. A ``transform_kv`` that returns an extended key set (KV reuse) gets
 its own key-padding mask for that layer; the queries stay the state's tokens. There are no vocabulary logits.
+
+``causal=True`` (the original OpenVLA) masks every key whose original position is after the
+query's (:func:`causal_masks`): positions, not slots, so a pruned or merged sequence stays
+causal in the model's own order, and an extended key set (numbered by position) too. With
+nothing padded and no bias it is SDPA's ``is_causal=True``, what the official model runs.
+``kv_cache``: each layer's keys/values as its attention used them (after ``transform_kv``),
+for the autoregressive decode steps that attend to the prefill.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import torch
@@ -45,10 +52,27 @@ __all__ = [
     "LlamaDecoderLayer",
     "LlamaBackbone",
     "key_padding_masks",
+    "causal_masks",
+    "LayerKV",
 ]
 
 #: (key, value) -> (key, value) of the same shape, or (key, value, key_valid) over another key set
 KVHook = Callable[[Tensor, Tensor], tuple[Tensor, ...]]
+#: (SDPA mask, additive mask), each None when nothing is masked
+Masks = tuple[Tensor | None, Tensor | None]
+#: an extended key set's (B, S_k) validity -> its masks
+KeyMasks = Callable[[Tensor], Masks]
+
+
+@dataclass(frozen=True)
+class LayerKV:
+    """One layer's keys/values (B, H_kv, S_k, hd) after RoPE, as its attention used them,
+    their (B, S_k) validity and the per-key bias the layer added (None: no bias)."""
+
+    key: Tensor
+    value: Tensor
+    valid: Tensor
+    bias: Tensor | None = None
 
 
 class RMSNorm(nn.Module):
@@ -107,8 +131,40 @@ def key_padding_masks(
     return additive, additive
 
 
+def causal_masks(
+    valid: Tensor,
+    positions: Tensor,
+    dtype: torch.dtype,
+    bias: Tensor | None = None,
+    key_valid: Tensor | None = None,
+    key_positions: Tensor | None = None,
+) -> Masks:
+    """Causal (B, 1, S, S_k) masks: query i sees real key j when ``pos_k[j] <= pos_q[i]``.
+
+    Keys default to the queries themselves. (None, None) when they are, nothing is padded and
+    there is no bias: the caller then runs SDPA with ``is_causal=True`` (the official path).
+    A padded query sees every real key (no empty row, so no NaN that a masked key could
+    carry into a real row).
+    """
+    own_keys = key_valid is None
+    kv = valid if key_valid is None else key_valid
+    kp = positions if key_positions is None else key_positions
+    if own_keys and bias is None and bool(valid.all()):
+        return None, None
+    allowed = kv[:, None, None, :] & ((kp[:, None, None, :] <= positions[:, None, :, None]) | ~valid[:, None, :, None])
+    additive = torch.zeros(allowed.shape, dtype=dtype, device=valid.device)
+    if bias is not None:
+        additive = additive + bias.to(dtype)[:, None, None, :]
+    additive.masked_fill_(~allowed, torch.finfo(dtype).min)
+    return (allowed if bias is None else additive), additive
+
+
+def _causal_additive(s: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    return torch.full((s, s), torch.finfo(dtype).min, dtype=dtype, device=device).triu(1)
+
+
 class LlamaAttention(nn.Module):
-    """Multi-head (optionally grouped-query) attention with RoPE, no causal mask."""
+    """Multi-head (optionally grouped-query) attention with RoPE; causal on request."""
 
     def __init__(self, cfg: LlamaTextConfig) -> None:
         super().__init__()
@@ -124,13 +180,21 @@ class LlamaAttention(nn.Module):
         x: Tensor,
         cos: Tensor,
         sin: Tensor,
-        masks: tuple[Tensor | None, Tensor | None],
+        masks: Masks,
         want_probs: bool = False,
         kv_hook: KVHook | None = None,
         probs_beside: bool = False,
+        causal: bool = False,
+        key_masks: KeyMasks | None = None,
+        kv_out: list[tuple[Tensor, Tensor, Tensor | None]] | None = None,
     ) -> tuple[Tensor, Tensor | None]:
         """``probs_beside``: the output comes from SDPA (bit for bit the plain path) and the
-        probabilities the method wants are computed on the side (one extra QK^T and softmax)."""
+        probabilities the method wants are computed on the side (one extra QK^T and softmax).
+
+        ``causal``: with ``masks`` None the attention is SDPA's ``is_causal``; given masks
+        already hold the causality (:func:`causal_masks`). ``key_masks``: the masks of an
+        extended key set (default: key padding only). ``kv_out``: receives (key, value,
+        extended validity or None) as the attention used them."""
         b, s, _ = x.shape
         q = self.q_proj(x).view(b, s, self.num_heads, self.head_dim).transpose(1, 2)
         k = self.k_proj(x).view(b, s, self.num_kv_heads, self.head_dim).transpose(1, 2)
@@ -139,7 +203,12 @@ class LlamaAttention(nn.Module):
         if kv_hook is not None:
             k, v, extended = _checked_kv(k, v, kv_hook(k, v))
             if extended is not None:  # another key set (KV reuse): its own padding mask
-                masks = key_padding_masks(extended, q.dtype)
+                masks = key_masks(extended) if key_masks is not None else key_padding_masks(extended, q.dtype)
+        else:
+            extended = None
+        if kv_out is not None:
+            kv_out.append((k, v, extended))
+        is_causal = causal and masks[0] is None
         if self.num_kv_heads != self.num_heads:
             rep = self.num_heads // self.num_kv_heads
             k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
@@ -148,11 +217,13 @@ class LlamaAttention(nn.Module):
             scores = torch.matmul(q, k.transpose(2, 3)) / (self.head_dim**0.5)
             if masks[1] is not None:
                 scores = scores + masks[1]
+            elif is_causal:
+                scores = scores + _causal_additive(s, scores.dtype, scores.device)
             probs = F.softmax(scores, dim=-1, dtype=torch.float32).to(q.dtype)
         if want_probs and not probs_beside:
             out = torch.matmul(probs, v)
         else:
-            out = F.scaled_dot_product_attention(q, k, v, attn_mask=masks[0], dropout_p=0.0, is_causal=False)
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=masks[0], dropout_p=0.0, is_causal=is_causal)
         out = out.transpose(1, 2).reshape(b, s, self.num_heads * self.head_dim)
         return self.o_proj(out), probs
 
@@ -209,7 +280,7 @@ class LlamaDecoderLayer(nn.Module):
         x: Tensor,
         cos: Tensor,
         sin: Tensor,
-        masks: tuple[Tensor | None, Tensor | None],
+        masks: Masks,
         want_probs: bool = False,
         kv_hook: KVHook | None = None,
         probs_beside: bool = False,
@@ -222,13 +293,17 @@ class LlamaDecoderLayer(nn.Module):
         x: Tensor,
         cos: Tensor,
         sin: Tensor,
-        masks: tuple[Tensor | None, Tensor | None],
+        masks: Masks,
         want_probs: bool = False,
         kv_hook: KVHook | None = None,
         probs_beside: bool = False,
+        **attention: object,
     ) -> tuple[Tensor, Tensor | None]:
-        """The first half of the block: ``x + attention(norm(x))`` (and the probabilities)."""
-        h, probs = self.self_attn(self.input_layernorm(x), cos, sin, masks, want_probs, kv_hook, probs_beside)
+        """The first half of the block: ``x + attention(norm(x))`` (and the probabilities);
+        ``attention``: :class:`LlamaAttention`'s ``causal``, ``key_masks``, ``kv_out``."""
+        h, probs = self.self_attn(
+            self.input_layernorm(x), cos, sin, masks, want_probs, kv_hook, probs_beside, **attention  # type: ignore[arg-type]
+        )
         return x + h, probs
 
     def mlp_residual(self, x: Tensor) -> Tensor:
@@ -239,32 +314,45 @@ class LlamaDecoderLayer(nn.Module):
 class LlamaBackbone(nn.Module):
     """Token embeddings, decoder layers and the final norm (the checkpoint's ``language_model.model``)."""
 
-    def __init__(self, cfg: LlamaTextConfig) -> None:
+    def __init__(self, cfg: LlamaTextConfig, causal: bool = False) -> None:
         super().__init__()
         self.cfg = cfg
+        self.causal = causal
         self.embed_tokens = nn.Embedding(cfg.vocab_size, cfg.hidden_size)
         self.layers = nn.ModuleList([LlamaDecoderLayer(cfg) for _ in range(cfg.num_hidden_layers)])
         self.norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps)
 
     def forward(
-        self, state: SequenceState, compressor: Compressor, layer_stats: CompressionStats | None = None
+        self,
+        state: SequenceState,
+        compressor: Compressor,
+        layer_stats: CompressionStats | None = None,
+        kv_cache: list[LayerKV | None] | None = None,
     ) -> SequenceState:
         """Run the compressor contract over all layers (``compress.loop.run_layers``); returns
         the state after the final norm.
 
         ``layer_stats``: when given, the wall time of each layer (hook included) is added
         under ``backbone.layerNN`` (for benchmarks; synchronises CUDA per layer).
+        ``kv_cache``: when given, receives one :class:`LayerKV` per layer (None for a layer
+        the method skips): what the decode steps of an autoregressive model attend to.
         """
         cfg = self.cfg
         dtype = state.hidden.dtype
+        causal = self.causal
         rope = WhenReplaced(lambda pos: rope_cos_sin(pos, cfg.head_dim, cfg.rope_theta, dtype))
-        masks = WhenReplaced(lambda layout, bias: key_padding_masks(layout.valid, dtype, bias))
+        if causal:
+            masks = WhenReplaced(lambda layout, bias, pos: causal_masks(layout.valid, pos, dtype, bias))
+        else:
+            masks = WhenReplaced(lambda layout, bias, pos: key_padding_masks(layout.valid, dtype, bias))
 
         def step(i: int, state: SequenceState, want: bool) -> tuple[SequenceState, Tensor | None, bool]:
             stats = compressor.stats
             if i in compressor.skip_layers:  # a removed layer: identity, no compute
                 for lengths in (stats.seq_len_per_layer, stats.kv_len_per_layer, stats.mlp_len_per_layer):
                     lengths.append([0] * state.layout.batch_size)
+                if kv_cache is not None:
+                    kv_cache.append(None)
                 return state, None, False
             seq = state.layout.lengths().tolist()
             stats.seq_len_per_layer.append(seq)
@@ -274,15 +362,33 @@ class LlamaBackbone(nn.Module):
             if hook is not None and state.attention_bias is not None:
                 hook = _no_bias_with_extended_keys(hook)
             layer = self.layers[i]
-            hidden, probs = layer.attention_residual(state.hidden, cos, sin, masks(state.layout, state.attention_bias),
-                                                     want_probs=want, kv_hook=hook,
-                                                     probs_beside=compressor.probs_beside_sdpa)
+            used: list[tuple[Tensor, Tensor, Tensor | None]] = []
+            extra = {"causal": True, "key_masks": _extended_causal_masks(state, dtype)} if causal else {}
+            hidden, probs = layer.attention_residual(
+                state.hidden, cos, sin, masks(state.layout, state.attention_bias, state.position_ids), want_probs=want,
+                kv_hook=hook, probs_beside=compressor.probs_beside_sdpa,
+                kv_out=used if kv_cache is not None else None, **extra,
+            )
             stats.kv_len_per_layer.append(keys_seen[0] if keys_seen else seq)
+            if kv_cache is not None:
+                k, v, extended = used[0]
+                own = extended is None
+                kv_cache.append(LayerKV(k, v, state.layout.valid if own else extended, state.attention_bias if own else None))
             state = before_mlp(compressor, i, replace(state, hidden=hidden), seq)
             return replace(state, hidden=layer.mlp_residual(state.hidden)), probs, False
 
         state = run_layers(state, compressor, len(self.layers), step, layer_stats, "backbone")
         return replace(state, hidden=self.norm(state.hidden))
+
+
+def _extended_causal_masks(state: SequenceState, dtype: torch.dtype) -> KeyMasks:
+    """Causal masks of an extended key set: its keys are numbered by original position."""
+
+    def masks(key_valid: Tensor) -> Masks:
+        key_pos = torch.arange(key_valid.shape[1], device=key_valid.device).expand_as(key_valid)
+        return causal_masks(state.layout.valid, state.position_ids, dtype, None, key_valid, key_pos)
+
+    return masks
 
 
 def _kv_hook(compressor: Compressor, layer: int, state: SequenceState, keys_seen: list[list[int]]) -> KVHook:

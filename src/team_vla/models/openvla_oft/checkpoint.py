@@ -47,8 +47,8 @@ class CheckpointFiles:
     config: Path
     weights: tuple[Path, ...]
     index: Path | None
-    action_head: Path
-    proprio_projector: Path
+    action_head: Path | None  # None for a model without heads (the original OpenVLA)
+    proprio_projector: Path | None
     statistics: Path | None
 
 
@@ -74,8 +74,10 @@ def _one_head_file(folder: Path, prefix: str) -> Path:
     return found[0]
 
 
-def locate_files(folder: str | Path) -> CheckpointFiles:
-    """Find every file of a checkpoint folder; missing ones raise ``FileNotFoundError``."""
+def locate_files(folder: str | Path, heads: bool = True) -> CheckpointFiles:
+    """Find every file of a checkpoint folder; missing ones raise ``FileNotFoundError``.
+
+    ``heads=False``: the folder has no head files (the original OpenVLA's)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"checkpoint folder not found: {folder}")
@@ -105,8 +107,8 @@ def locate_files(folder: str | Path) -> CheckpointFiles:
         config=config,
         weights=weights,
         index=index_path,
-        action_head=_one_head_file(folder, "action_head"),
-        proprio_projector=_one_head_file(folder, "proprio_projector"),
+        action_head=_one_head_file(folder, "action_head") if heads else None,
+        proprio_projector=_one_head_file(folder, "proprio_projector") if heads else None,
         statistics=stats if stats.is_file() else None,
     )
 
@@ -115,12 +117,14 @@ def read_config(files: CheckpointFiles, num_images: int | None = None) -> OFTCon
     return OFTConfig.from_json(files.config, num_images=num_images)
 
 
-def validate_statistics(stats: Any, config: OFTConfig, source: str) -> dict[str, Any]:
-    """Check every key has ``action``/``proprio`` ``q01``/``q99`` of the right lengths."""
+def validate_statistics(stats: Any, config: OFTConfig, source: str, proprio: bool = True) -> dict[str, Any]:
+    """Check every key has ``action`` (and with ``proprio``, ``proprio``) ``q01``/``q99`` of
+    the right lengths (the original OpenVLA reads no proprio statistics)."""
     if not isinstance(stats, Mapping) or not stats:
         raise ValueError(f"{source}: dataset statistics must be a non-empty JSON object of dataset keys")
+    parts = (("action", config.action_dim),) + ((("proprio", config.proprio_dim),) if proprio else ())
     for key, entry in stats.items():
-        for part, dim in (("action", config.action_dim), ("proprio", config.proprio_dim)):
+        for part, dim in parts:
             block = entry.get(part) if isinstance(entry, Mapping) else None
             if not isinstance(block, Mapping):
                 raise ValueError(f"{source}: statistics[{key!r}] lacks the {part!r} block")
@@ -134,19 +138,20 @@ def validate_statistics(stats: Any, config: OFTConfig, source: str) -> dict[str,
     return dict(stats)
 
 
-def read_statistics(files: CheckpointFiles, config: OFTConfig) -> dict[str, Any]:
+def read_statistics(files: CheckpointFiles, config: OFTConfig, proprio: bool = True) -> dict[str, Any]:
     """``dataset_statistics.json``, or the ``norm_stats`` embedded in ``config.json``."""
     if files.statistics is not None:
-        return validate_statistics(_read_json(files.statistics), config, files.statistics.name)
+        return validate_statistics(_read_json(files.statistics), config, files.statistics.name, proprio)
     if config.norm_stats:
-        return validate_statistics(config.norm_stats, config, "config.json norm_stats")
+        return validate_statistics(config.norm_stats, config, "config.json norm_stats", proprio)
     raise FileNotFoundError(
         f"{files.folder}: dataset_statistics.json is missing (and config.json has no norm_stats)"
     )
 
 
-def unused_pattern(model: nn.Module) -> re.Pattern[str]:
-    """Names of checkpoint tensors that cannot affect the actions for this model."""
+def unused_pattern(model: nn.Module, lm_head: bool = False) -> re.Pattern[str]:
+    """Names of checkpoint tensors that cannot affect the actions for this model
+    (``lm_head=True``: the model reads its LM head, as the original OpenVLA does)."""
     parts = []
     for tower_name in ("featurizer", "fused_featurizer"):
         tower = getattr(model.vision_backbone, tower_name)
@@ -154,7 +159,8 @@ def unused_pattern(model: nn.Module) -> re.Pattern[str]:
         parts.append(
             rf"vision_backbone\.{tower_name}\.(blocks\.{last}\.|norm\.|fc_norm\.|attn_pool\.|head\.)"
         )
-    parts.append(r"language_model\.lm_head\.")
+    if not lm_head:
+        parts.append(r"language_model\.lm_head\.")
     return re.compile("^(" + "|".join(parts) + ")")
 
 
@@ -253,9 +259,13 @@ def _read_head(
 def load_weights(model: nn.Module, files: CheckpointFiles, dtype: torch.dtype, device: torch.device) -> None:
     """Read every tensor strictly and assign it into ``model`` (built on the meta device)."""
     expected = expected_names_shapes(model)
-    sd = _read_safetensors(files, expected["vla"], unused_pattern(model), dtype, device)
-    sd.update(_read_head(files.action_head, "action_head", expected["action_head"], dtype, device))
-    sd.update(_read_head(files.proprio_projector, "proprio_projector", expected["proprio_projector"], dtype, device))
+    lm_head = any(name.startswith("language_model.lm_head.") for name in expected["vla"])
+    sd = _read_safetensors(files, expected["vla"], unused_pattern(model, lm_head), dtype, device)
+    for group, path in (("action_head", files.action_head), ("proprio_projector", files.proprio_projector)):
+        if path is not None:
+            sd.update(_read_head(path, group, expected[group], dtype, device))
+        elif expected[group]:
+            raise ValueError(f"{files.folder}: the model has {group} tensors but no {group} file was located")
     model.load_state_dict(sd, strict=True, assign=True)
     left = [n for n, t in list(model.named_parameters()) + list(model.named_buffers()) if t.is_meta]
     if left:

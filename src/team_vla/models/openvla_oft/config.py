@@ -193,6 +193,11 @@ class OFTConfig:
         _need_int("action_head_blocks", self.action_head_blocks, 0)
 
     # ------------------------------------------------------------------ derived
+    @classmethod
+    def _default_num_images(cls) -> int:
+        """The family's camera views (a subclass, the original OpenVLA, reads one)."""
+        return cls.__dataclass_fields__["num_images"].default  # type: ignore[no-any-return]
+
     @property
     def num_readout(self) -> int:
         """Hidden states the action head reads: chunk * action_dim (56 for LIBERO)."""
@@ -223,7 +228,7 @@ class OFTConfig:
             raise ValueError(f"image_sizes must be a list of 2 ints, got {sizes!r}")
         acts = d.get("timm_override_act_layers") or [None, None]
         kwargs = d.get(_TIMM_KWARGS_KEY) or [{}, {}]
-        n_img = num_images if num_images is not None else d.get(_NUM_IMAGES_KEY, 2)
+        n_img = num_images if num_images is not None else d.get(_NUM_IMAGES_KEY, cls._default_num_images())
         return cls(
             timm_model_ids=(ids[0], ids[1]),
             image_sizes=(sizes[0], sizes[1]),
@@ -274,7 +279,7 @@ class OFTConfig:
             out["norm_stats"] = self.norm_stats
         if any(self.timm_kwargs):
             out[_TIMM_KWARGS_KEY] = [dict(k) for k in self.timm_kwargs]
-        if self.num_images != 2:
+        if self.num_images != self._default_num_images():
             out[_NUM_IMAGES_KEY] = self.num_images
         return out
 

@@ -31,7 +31,7 @@ from team_vla.models.openvla_oft.config import OFTConfig
 from team_vla.models.openvla_oft.heads import L1RegressionActionHead
 from team_vla.models.openvla_oft.image import TOWER_NORMS, frames_from_pixel_values
 from team_vla.models.openvla_oft.projector import FusedProjector, ProprioProjector
-from team_vla.models.openvla_oft.recipe import recipe_tensor
+from team_vla.models.openvla_oft.recipe import random_model
 from team_vla.models.openvla_oft.sequence import assemble_sequence, split_prompts
 from team_vla.models.openvla_oft.stats import (
     normalize_proprio,
@@ -40,12 +40,8 @@ from team_vla.models.openvla_oft.stats import (
     unnormalize_actions,
 )
 from team_vla.models.openvla_oft.vision import FusedVisionBackbone
-from team_vla.models.fast_fill import fill_from_pool, normal_pool
 
-__all__ = ["OFTOutput", "OpenVLAOFT", "model_names_shapes"]
-
-# Models with more parameters than this get the fast (pool-tiled) random fill by default.
-_FAST_INIT_THRESHOLD = 300_000_000
+__all__ = ["OFTOutput", "OpenVLAOFT", "ProcessorSlot", "model_names_shapes"]
 
 
 @dataclass
@@ -70,7 +66,51 @@ class LanguageModel(nn.Module):
         self.model = LlamaBackbone(config.text)
 
 
-class OpenVLAOFT(CompressorHost, nn.Module):
+class ProcessorSlot:
+    """The processor a Prismatic model (OFT, OpenVLA) carries: a synthetic one for random
+    weights, the folder's tokenizer for a checkpoint, and a clear error when there is none."""
+
+    config: OFTConfig
+    vision_backbone: FusedVisionBackbone
+    _processor: Any = None
+    _processor_error: str | None = "no processor attached"
+
+    @property
+    def processor(self) -> Any:
+        if self._processor is None:
+            raise FileNotFoundError(f"predict_action needs a processor: {self._processor_error}")
+        return self._processor
+
+    @processor.setter
+    def processor(self, value: Any) -> None:
+        self._processor, self._processor_error = value, None if value is not None else "processor set to None"
+
+    def _attach_synthetic_processor(self) -> None:
+        try:
+            from team_vla.models.openvla_oft.processor import OFTProcessor
+
+            self._processor = OFTProcessor.synthetic(
+                self.config.text.vocab_size, num_images=self.config.num_images, image_size=self.vision_backbone.image_size
+            )
+            self._processor_error = None
+        except ImportError as e:  # the processor module is optional for the low-level entry
+            self._processor, self._processor_error = None, f"cannot import the OFT processor ({e})"
+
+    def _attach_folder_processor(self, folder: Path) -> None:
+        try:
+            from team_vla.models.openvla_oft.processor import OFTProcessor
+
+            self._processor = OFTProcessor.from_pretrained(
+                folder, num_images=self.config.num_images, image_size=self.vision_backbone.image_size
+            )
+            self._processor_error = None
+        except FileNotFoundError as e:
+            self._processor, self._processor_error = None, f"the checkpoint has no tokenizer: {e}"
+        except ImportError as e:
+            self._processor, self._processor_error = None, f"cannot import the OFT processor ({e})"
+
+
+class OpenVLAOFT(ProcessorSlot, CompressorHost, nn.Module):
     """The clean-room OpenVLA-OFT policy."""
 
     passes_frames = True  # the forward recovers the 0-255 frames from its pixel values
@@ -89,20 +129,8 @@ class OpenVLAOFT(CompressorHost, nn.Module):
         self.profile_layers = False  # time each decoder layer into last_stats (benchmarks)
         self.norm_stats: dict[str, Any] = {}
         self.default_unnorm_key: str | None = None
-        self._processor: Any = None
-        self._processor_error: str | None = "no processor attached"
 
     # ------------------------------------------------------------------ properties
-    @property
-    def processor(self) -> Any:
-        if self._processor is None:
-            raise FileNotFoundError(f"predict_action needs a processor: {self._processor_error}")
-        return self._processor
-
-    @processor.setter
-    def processor(self, value: Any) -> None:
-        self._processor, self._processor_error = value, None if value is not None else "processor set to None"
-
     @property
     def num_backbone_layers(self) -> int:
         """Decoder layers (what ``Compressor.check_model`` and ``team_vla.compress`` check)."""
@@ -133,25 +161,7 @@ class OpenVLAOFT(CompressorHost, nn.Module):
         default above 3e8 parameters) fills tensors from one shared pool of normal samples
         with the recipe's scales: deterministic and seconds for 7B, good for timing only.
         """
-        if not isinstance(seed, int) or seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-        with torch.device("meta"):
-            model = cls(config)
-        model = model.to(dtype=dtype).to_empty(device=torch.device(device))
-        n = sum(p.numel() for p in model.parameters())
-        use_fast = n > _FAST_INIT_THRESHOLD if fast is None else fast
-        pool = normal_pool(seed, torch.device(device)) if use_fast else None
-        with torch.no_grad():
-            for full_name, p in model.named_parameters():
-                name = _recipe_name(full_name)
-                if pool is None:
-                    p.copy_(recipe_tensor(name, p.shape, seed))
-                else:
-                    fill_from_pool(p, name, pool)
-        buffers = [name for name, _ in model.named_buffers()]
-        if buffers:  # to_empty leaves buffers uninitialised; the model is designed to have none
-            raise ValueError(f"random init cannot fill buffers {buffers}")
-        model.eval().requires_grad_(False)
+        model = random_model(lambda: cls(config), seed, dtype, device, fast, _recipe_name)
         model.norm_stats = synthetic_libero_stats()
         model._attach_synthetic_processor()
         return model
@@ -187,30 +197,6 @@ class OpenVLAOFT(CompressorHost, nn.Module):
         model.default_unnorm_key = unnorm_key
         model._attach_folder_processor(files.folder)
         return model
-
-    def _attach_synthetic_processor(self) -> None:
-        try:
-            from team_vla.models.openvla_oft.processor import OFTProcessor
-
-            self._processor = OFTProcessor.synthetic(
-                self.config.text.vocab_size, num_images=self.config.num_images, image_size=self.vision_backbone.image_size
-            )
-            self._processor_error = None
-        except ImportError as e:  # the processor module is optional for the low-level entry
-            self._processor, self._processor_error = None, f"cannot import the OFT processor ({e})"
-
-    def _attach_folder_processor(self, folder: Path) -> None:
-        try:
-            from team_vla.models.openvla_oft.processor import OFTProcessor
-
-            self._processor = OFTProcessor.from_pretrained(
-                folder, num_images=self.config.num_images, image_size=self.vision_backbone.image_size
-            )
-            self._processor_error = None
-        except FileNotFoundError as e:
-            self._processor, self._processor_error = None, f"the checkpoint has no tokenizer: {e}"
-        except ImportError as e:
-            self._processor, self._processor_error = None, f"cannot import the OFT processor ({e})"
 
     # ------------------------------------------------------------------ low-level entry
     def forward(self, *args: Any, **kwargs: Any) -> OFTOutput:

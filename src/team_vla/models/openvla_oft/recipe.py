@@ -13,11 +13,13 @@ import json
 import math
 import zlib
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import torch
 from safetensors.torch import save_file
-from torch import Tensor
+from torch import Tensor, nn
+
+from team_vla.models.fast_fill import fill_from_pool, normal_pool
 
 __all__ = [
     "recipe_tensor",
@@ -25,6 +27,7 @@ __all__ = [
     "normalize_names_shapes",
     "write_official_checkpoint",
     "GROUPS",
+    "random_model",
 ]
 
 #: the three weight groups of a checkpoint folder
@@ -50,19 +53,61 @@ def recipe_tensor(name: str, shape: Sequence[int], seed: int = 0) -> Tensor:
     return 1.0 + 0.1 * torch.randn(shape, generator=g)
 
 
+# Models with more parameters than this get the fast (pool-tiled) random fill by default.
+_FAST_INIT_THRESHOLD = 300_000_000
+
+
+def random_model(
+    make: Callable[[], nn.Module],
+    seed: int,
+    dtype: torch.dtype,
+    device: str | torch.device,
+    fast: bool | None,
+    recipe_name: Callable[[str], str] = lambda name: name,
+) -> nn.Module:
+    """``make()`` built on the meta device and filled with recipe weights, in eval mode.
+
+    With ``fast=False`` each tensor follows the golden recipe under ``recipe_name(name)``
+    (seed 0 gives exactly the golden weights). ``fast=True`` (the default above 3e8
+    parameters) tiles tensors from one shared pool of normal samples with the recipe's
+    scales: deterministic and seconds for 7B, good for timing only.
+    """
+    if not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    with torch.device("meta"):
+        model = make()
+    model = model.to(dtype=dtype).to_empty(device=torch.device(device))
+    n = sum(p.numel() for p in model.parameters())
+    use_fast = n > _FAST_INIT_THRESHOLD if fast is None else fast
+    pool = normal_pool(seed, torch.device(device)) if use_fast else None
+    with torch.no_grad():
+        for full_name, p in model.named_parameters():
+            name = recipe_name(full_name)
+            if pool is None:
+                p.copy_(recipe_tensor(name, p.shape, seed))
+            else:
+                fill_from_pool(p, name, pool)
+    buffers = [name for name, _ in model.named_buffers()]
+    if buffers:  # to_empty leaves buffers uninitialised; the models are designed to have none
+        raise ValueError(f"random init cannot fill buffers {buffers}")
+    model.eval().requires_grad_(False)
+    return model
+
+
 def recipe_state_dict(names_shapes: Iterable[tuple[str, Sequence[int]]], seed: int = 0) -> dict[str, Tensor]:
     """``{name: recipe_tensor(name, shape)}`` for ``[(name, shape), ...]``."""
     return {name: recipe_tensor(name, shape, seed) for name, shape in names_shapes}
 
 
-def normalize_names_shapes(names_shapes: Mapping[str, Any]) -> NamesShapes:
+def normalize_names_shapes(names_shapes: Mapping[str, Any], heads: bool = True) -> NamesShapes:
     """Accept ``config_<case>.json["state_dict"]`` or ``names_shapes_full.json`` layouts.
 
     Returns ``{"vla": [(name, shape)], "action_head": [...], "proprio_projector": [...]}``
-    with the heads' *bare* names (no ``module.`` prefix).
+    with the heads' *bare* names (no ``module.`` prefix); ``heads=False``: the VLA group only
+    (the original OpenVLA has no heads).
     """
     out: NamesShapes = {}
-    for group in GROUPS:
+    for group in GROUPS if heads else GROUPS[:1]:
         if group not in names_shapes:
             raise ValueError(f"names_shapes lacks the group {group!r} (has {sorted(names_shapes)})")
         entries = names_shapes[group]
@@ -104,8 +149,13 @@ def write_official_checkpoint(
     step: int = 150000,
     seed: int = 0,
     dtype: torch.dtype = torch.float32,
+    heads: bool = True,
+    adjust: Callable[[str, Tensor], Tensor] | None = None,
 ) -> Path:
     """Write recipe weights as an official OpenVLA-OFT checkpoint folder; returns the folder.
+
+    ``heads=False`` writes an original-OpenVLA folder (no head files); ``adjust(name,
+    tensor)`` may change a recipe tensor before it is saved (a golden case's scaling).
 
     ``names_shapes``: ``config_<case>.json["state_dict"]``, ``names_shapes_full.json`` or
     :func:`team_vla.models.openvla_oft.model.model_names_shapes`. ``checkpoint_config`` becomes ``config.json`` and
@@ -121,13 +171,16 @@ def write_official_checkpoint(
         raise ValueError(f"shards must be an integer >= 1, got {shards!r}")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    ns = normalize_names_shapes(names_shapes)
+    ns = normalize_names_shapes(names_shapes, heads)
     vla = ns["vla"]
     if shards > len(vla):
         raise ValueError(f"shards ({shards}) must not exceed the number of tensors ({len(vla)})")
 
     def make(rows: list[tuple[str, tuple[int, ...]]]) -> dict[str, Tensor]:
-        return {n: t.to(dtype).contiguous() for n, t in recipe_state_dict(rows, seed).items()}
+        made = recipe_state_dict(rows, seed)
+        if adjust is not None:
+            made = {n: adjust(n, t) for n, t in made.items()}
+        return {n: t.to(dtype).contiguous() for n, t in made.items()}
 
     if shards == 1:
         save_file(make(vla), str(folder / "model.safetensors"), metadata={"format": "pt"})
@@ -146,6 +199,8 @@ def write_official_checkpoint(
         (folder / "model.safetensors.index.json").write_text(json.dumps(index, indent=2))
 
     for group, prefix in (("action_head", "action_head"), ("proprio_projector", "proprio_projector")):
+        if group not in ns:
+            continue
         sd = {f"module.{n}": t.to(dtype) for n, t in recipe_state_dict(ns[group], seed).items()}
         torch.save(sd, folder / f"{prefix}--{step}_checkpoint.pt")
 

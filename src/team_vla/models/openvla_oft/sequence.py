@@ -23,7 +23,15 @@ from torch import Tensor
 from team_vla.compress.layout import Role, Segment, TokenLayout
 from team_vla.models.openvla_oft.config import PROMPT_END_TOKEN, TEMPLATE_PREFIX, TEMPLATE_SUFFIX
 
-__all__ = ["PromptRow", "split_prompts", "default_prompt_roles", "row_segments", "assemble_sequence"]
+__all__ = [
+    "PromptRow",
+    "split_prompts",
+    "default_prompt_roles",
+    "role_runs",
+    "row_segments",
+    "pad_right",
+    "assemble_sequence",
+]
 
 
 @dataclass(frozen=True)
@@ -108,22 +116,40 @@ def split_prompts(
     return rows
 
 
+def role_runs(roles: list[Role]) -> list[Segment]:
+    """One segment per run of equal roles, in order."""
+    segs, start = [], 0
+    for j in range(1, len(roles) + 1):
+        if j == len(roles) or roles[j] != roles[start]:
+            segs.append(Segment(roles[start], j - start))
+            start = j
+    return segs
+
+
 def row_segments(prompt_roles: list[Role], num_images: int, grid: int, num_readout: int) -> list[Segment]:
     """Segments of one sample; read-out = last prompt token + first ``num_readout - 1`` placeholders."""
     segs = [Segment(Role.BOS, 1)]
     segs += [Segment(Role.VISUAL, grid * grid, view=v) for v in range(num_images)]
     segs.append(Segment(Role.PROPRIO, 1))
-    body, last = prompt_roles[:-1], prompt_roles[-1]
-    start = 0
-    for j in range(1, len(body) + 1):  # runs of equal roles
-        if j == len(body) or body[j] != body[start]:
-            segs.append(Segment(body[start], j - start))
-            start = j
-    segs.append(Segment(last, 1, readout=True))
+    segs += role_runs(prompt_roles[:-1])
+    segs.append(Segment(prompt_roles[-1], 1, readout=True))
     segs.append(Segment(Role.ACTION, num_readout - 1, readout=True))
     segs.append(Segment(Role.ACTION, 1))
     segs.append(Segment(Role.STOP, 1))
     return segs
+
+
+def pad_right(seqs: list[Tensor]) -> tuple[Tensor, Tensor]:
+    """Per-sample (S_b, D) sequences -> (B, S, D) right-padded with zeros and (B, S) position
+    ids ``0..S_b-1`` (0 on the padding)."""
+    width = max(s.shape[0] for s in seqs)
+    first = seqs[0]
+    hidden = first.new_zeros(len(seqs), width, first.shape[1])
+    position_ids = torch.zeros(len(seqs), width, dtype=torch.long, device=first.device)
+    for i, s in enumerate(seqs):
+        hidden[i, : s.shape[0]] = s
+        position_ids[i, : s.shape[0]] = torch.arange(s.shape[0], device=first.device)
+    return hidden, position_ids
 
 
 def assemble_sequence(
@@ -140,19 +166,14 @@ def assemble_sequence(
     ``token_embeddings[b]`` holds the embeddings of ``rows[b].ids`` (BOS first);
     ``patches`` is (B, V * grid^2, D), ``proprio`` (B, D), ``stop_embedding`` (D,).
     """
-    b, _, d = patches.shape
+    d = patches.shape[2]
     num_images = patches.shape[1] // (grid * grid)
     zeros = torch.zeros(num_readout, d, dtype=patches.dtype, device=patches.device)
     seqs = []
     for i, row in enumerate(rows):
         emb = token_embeddings[i]
         seqs.append(torch.cat([emb[:1], patches[i], proprio[i : i + 1], emb[1:], zeros, stop_embedding[None]], dim=0))
-    width = max(s.shape[0] for s in seqs)
-    hidden = patches.new_zeros(b, width, d)
-    position_ids = torch.zeros(b, width, dtype=torch.long, device=patches.device)
-    for i, s in enumerate(seqs):
-        hidden[i, : s.shape[0]] = s
-        position_ids[i, : s.shape[0]] = torch.arange(s.shape[0], device=patches.device)
+    hidden, position_ids = pad_right(seqs)
     layout = TokenLayout.from_segments(
         [row_segments(r.roles, num_images, grid, num_readout) for r in rows], grid=grid, device=patches.device
     )

@@ -100,8 +100,11 @@ def normalize_proprio(raw: np.ndarray, block: Mapping[str, Any]) -> np.ndarray:
     return np.where(mask, y, x)
 
 
-def unnormalize_actions(normalized: np.ndarray, block: Mapping[str, Any]) -> np.ndarray:
-    """``0.5 (a + 1) (q99 - q01 + 1e-8) + q01`` on masked dims, float64; others unchanged."""
+def unnormalize_actions(normalized: np.ndarray, block: Mapping[str, Any], eps: float = 1e-8) -> np.ndarray:
+    """``0.5 (a + 1) (q99 - q01 + eps) + q01`` on masked dims, float64; others unchanged.
+
+    ``eps``: OpenVLA-OFT adds 1e-8; the original OpenVLA adds nothing (``eps=0``, exact:
+    adding 0.0 changes no bit)."""
     a = np.asarray(normalized, dtype=np.float64)
     q01, q99, mask = _bounds(block, a.shape[-1], "action")
-    return np.where(mask, 0.5 * (a + 1.0) * (q99 - q01 + 1e-8) + q01, a)
+    return np.where(mask, 0.5 * (a + 1.0) * (q99 - q01 + eps) + q01, a)
