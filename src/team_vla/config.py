@@ -39,6 +39,11 @@ class TeamConfig:
         use_expansion: False keeps the raw anchors (no density expansion).
         merge_mode: ``"merge"`` (soft bipartite merge) or ``"prune"`` (drop the targets),
             the paper's merging-vs-pruning ablation.
+        merge_guides: the stage-2 guides besides the text tokens: ``"actions"`` (the paper's
+            OFT action placeholders; a layout without them, pi0's, uses the text alone) or
+            ``"readout"`` (the positions whose hidden states produce the actions: OFT's 56
+            read-out positions, the original OpenVLA's last prompt token, the query of its
+            first action token; the autoregressive model has no action tokens at prefill).
         seed: seed of the compressor's generator (sparse expansion).
     """
 
@@ -52,6 +57,7 @@ class TeamConfig:
     use_anchors: bool = True
     use_expansion: bool = True
     merge_mode: MergeMode = "merge"
+    merge_guides: str = "actions"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -76,6 +82,8 @@ class TeamConfig:
             raise ValueError(f"anchor_scope must be 'per_view' or 'joint', got {self.anchor_scope!r}")
         if self.merge_mode not in ("merge", "prune"):
             raise ValueError(f"merge_mode must be 'merge' or 'prune', got {self.merge_mode!r}")
+        if self.merge_guides not in ("actions", "readout"):
+            raise ValueError(f"merge_guides must be 'actions' or 'readout', got {self.merge_guides!r}")
         for name in ("use_anchors", "use_expansion"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")

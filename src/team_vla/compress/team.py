@@ -165,7 +165,8 @@ class TeamCompressor(Compressor):
         hidden = state.hidden
         vis_pos, vis_valid = pack_positions(visual)  # (B, Nv)
         vis = gather_tokens(hidden, vis_pos)
-        guide_pos, guide_valid = pack_positions(layout.mask(*self._text_roles(), Role.ACTION))
+        extra = layout.mask(Role.ACTION) if self.config.merge_guides == "actions" else layout.readout
+        guide_pos, guide_valid = pack_positions(layout.mask(*self._text_roles()) | extra)
         scores = rank_by_guidance(vis, gather_tokens(hidden, guide_pos), guide_valid)
         scores = scores.masked_fill(~vis_valid, float("-inf"))
         order = torch.argsort(scores, dim=1, descending=True, stable=True)  # ties: lowest index first

@@ -29,6 +29,7 @@ from torch import Tensor, nn
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
 from team_vla.compress.host import CompressorHost
 from team_vla.compress.layout import TokenLayout
+from team_vla.config import TeamConfig
 from team_vla.models.openvla.config import OpenVLAConfig
 from team_vla.models.openvla.generate import greedy_generate
 from team_vla.models.openvla.sequence import assemble_prefill
@@ -105,6 +106,20 @@ class OpenVLA(ProcessorSlot, CompressorHost, nn.Module):
     @property
     def device(self) -> torch.device:
         return self.language_model.model.embed_tokens.weight.device
+
+    def team_preset(self, name: str, **overrides: Any) -> TeamConfig:
+        """The paper's preset ``name`` transferred to the original OpenVLA (not tuned on it):
+        u, k and tau as published; M scaled to this model's one view (the paper's M is of
+        OFT's 512 tokens: 50/130/80 become 25/65/40 of 256); the merge at the middle layer;
+        the stage-2 guides are the text and the read-out (the last prompt token, whose
+        query yields the first action token: no action tokens exist at prefill)."""
+        base = TeamConfig.preset(name)
+        views = self.config.num_images
+        scaled = None if base.merge_budget is None else max(1, round(base.merge_budget * views / 2))
+        return base.replace(
+            **{"merge_budget": scaled, "merge_layer": self.num_backbone_layers // 2, "merge_guides": "readout",
+               **overrides}
+        )
 
     # ------------------------------------------------------------------ construction
     @classmethod
