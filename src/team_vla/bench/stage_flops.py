@@ -23,6 +23,9 @@ class StageFlops:
     backbone_layers: list[float] = field(default_factory=list)
     head: float = 0.0
     method: float = 0.0  # the compression method's own matmuls (see team_method_flops)
+    #: an autoregressive model's decode steps after the prefill (the original OpenVLA's 6;
+    #: their LM-head rows are in ``head``); 0 for one-pass models
+    decode: float = 0.0
 
     @property
     def backbone(self) -> float:
@@ -30,7 +33,7 @@ class StageFlops:
 
     @property
     def total(self) -> float:
-        return self.vision + self.projector + self.proprio + self.backbone + self.head + self.method
+        return self.vision + self.projector + self.proprio + self.backbone + self.head + self.method + self.decode
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)

@@ -30,6 +30,8 @@ LayerLengths = tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]]
 #: the backbone depth the paper's presets were tuned for (Llama-2-7B)
 PRESET_DEPTH = 32
 RANDOM_MODELS = ("tiny",)
+#: ``--random-model`` names of the original OpenVLA (random weights, nothing to download)
+RANDOM_OPENVLA_MODELS = ("openvla-tiny",)
 
 
 @dataclass(frozen=True)
@@ -128,11 +130,15 @@ class OFTPolicy:
         if compressor is not None:
             compressor.reset()
 
-    def query(self, inputs: PolicyInput, instruction: str) -> QueryResult:
-        t0 = time.perf_counter()
-        actions = self.model.predict_action(
+    def predict(self, inputs: PolicyInput, instruction: str) -> np.ndarray:
+        """The model's un-normalised (K, 7) actions for one observation."""
+        return self.model.predict_action(
             images=inputs.images, instruction=instruction, proprio=inputs.proprio, unnorm_key=self.unnorm_key
         )
+
+    def query(self, inputs: PolicyInput, instruction: str) -> QueryResult:
+        t0 = time.perf_counter()
+        actions = self.predict(inputs, instruction)
         # predict_action returns numpy, so the device has finished by now (no sync needed)
         latency = (time.perf_counter() - t0) * 1e3
         stats = getattr(self.model, "last_stats", None)
@@ -143,6 +149,16 @@ class OFTPolicy:
         if observe is not None:  # methods that follow the robot's motion (SpecPrune-VLA's velocity switch)
             observe(chunk)
         return QueryResult(chunk, latency, s1, s2, timings, layer_lengths(stats), visual_tokens_in(stats))
+
+
+class OpenVLAPolicy(OFTPolicy):
+    """The original OpenVLA under the official ``run_libero_eval.py`` protocol: the agent view
+    only (no wrist image, no proprio), one action per query, executed at once; the gripper
+    post-processing (2x - 1, sign, negation), the wait steps and the step caps are OFT's."""
+
+    def predict(self, inputs: PolicyInput, instruction: str) -> np.ndarray:
+        action = self.model.predict_action(inputs.agent_frame, instruction, unnorm_key=self.unnorm_key)
+        return np.asarray(action, dtype=np.float64).reshape(1, -1)
 
 
 # ---------------------------------------------------------------------- construction
@@ -266,6 +282,7 @@ def build_policy(
     model_seed: int = 0,
     unnorm_key: str | None = None,
     random_layers: int | None = None,
+    family: str = "oft",
 ) -> OFTPolicy:
     """Load (or build) the model, attach the method, and wrap it as a policy.
 
@@ -278,30 +295,41 @@ def build_policy(
     registered name (``team_vla.methods.available()``) and ``options`` its options; TEAM's
     ``preset`` defaults to the suite's own. ``random_layers`` gives a random model another
     backbone depth (``team-vla ablate``: tiny width at the 7B's 32 layers); it is part of the
-    model id, so such runs never mix with the plain preset's.
+    model id, so such runs never mix with the plain preset's. ``family="openvla"``: the
+    original OpenVLA (``random_model="openvla-tiny"``), its model id tagged ``[openvla]`` and
+    TEAM's preset from ``OpenVLA.team_preset`` (M scaled to one view, read-out guides).
     """
     import team_vla
     from team_vla.compress.api import backbone_depth
+    from team_vla.models.openvla import OpenVLA, OpenVLAConfig
     from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
     from team_vla.models.openvla_oft.stats import suite_unnorm_key
 
-    folder = model_source(checkpoint, random_model, RANDOM_MODELS)
+    if family not in ("oft", "openvla"):
+        raise ValueError(f"family must be 'oft' or 'openvla', got {family!r}")
+    openvla = family == "openvla"
+    model_cls: Any = OpenVLA if openvla else OpenVLAOFT
+    folder = model_source(checkpoint, random_model, RANDOM_OPENVLA_MODELS if openvla else RANDOM_MODELS)
     opts = method_options(suite, method, preset, options)
     if folder is not None:
         dtype = dtype or "bfloat16"
-        model = OpenVLAOFT.from_pretrained(folder, dtype=_torch_dtype(dtype), device=device)
+        model = model_cls.from_pretrained(folder, dtype=_torch_dtype(dtype), device=device)
         model_id = checkpoint_fingerprint(folder)
     else:
         dtype = dtype or "float32"
-        cfg = OFTConfig.tiny()
+        cfg = OpenVLAConfig.tiny() if openvla else OFTConfig.tiny()
         if random_layers is not None:
             if isinstance(random_layers, bool) or not isinstance(random_layers, int) or random_layers < 1:
                 raise ValueError(f"random_layers must be an integer >= 1, got {random_layers!r}")
             cfg = cfg.with_(text=dataclasses.replace(cfg.text, num_hidden_layers=random_layers))
-        model = OpenVLAOFT.random(cfg, seed=model_seed, dtype=_torch_dtype(dtype), device=device)
+        model = model_cls.random(cfg, seed=model_seed, dtype=_torch_dtype(dtype), device=device)
         model_id = f"random:{random_model}:seed={model_seed}"
         if random_layers is not None:
             model_id += f":layers={random_layers}"
+    if openvla:
+        model_id += "[openvla]"
+        if method == "team":  # the family's own transfer of the paper's preset
+            opts = model.team_preset(preset or suite, **dict(options or {}))
     if opts is None:
         team_vla.compress(model, None)
         config_dict: dict[str, Any] = {}
@@ -324,5 +352,5 @@ def build_policy(
     if key != default_key:
         model_id += f"[unnorm={key}]"  # other statistics, other actions: another run
     info = PolicyInfo(model_id, method, preset, config_dict, str(device), dtype)
-    return OFTPolicy(model, key, info)
+    return (OpenVLAPolicy if openvla else OFTPolicy)(model, key, info)
 
