@@ -14,6 +14,7 @@ from pathlib import Path
 DRIVER = """
 import json, sys
 cases, folder, max_steps, one_thread = json.loads(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4] == "1"
+random_model = sys.argv[5]
 if one_thread:
     import torch
     torch.set_num_threads(1)  # tiny model: with other busy processes, 2 OpenMP threads were many times slower
@@ -21,7 +22,7 @@ from team_vla import cli
 codes = {}
 for method, options in cases.items():
     print(f"=== {method}", flush=True)
-    codes[method] = cli.main(["eval", "--suite", "libero_spatial", "--random-model", "tiny", "--method", method,
+    codes[method] = cli.main(["eval", "--suite", "libero_spatial", "--random-model", random_model, "--method", method,
                               "--tasks", "0", "--trials", "1", "--max-steps", max_steps, "--db", f"{folder}/{method}.sqlite",
                               "--no-progress", *options])
 print("CODES " + json.dumps(codes), flush=True)
@@ -29,13 +30,15 @@ print("CODES " + json.dumps(codes), flush=True)
 
 
 def run_cli_episodes(
-    folder: Path, cases: dict[str, list[str]], max_steps: int, one_thread: bool = False
+    folder: Path, cases: dict[str, list[str]], max_steps: int, one_thread: bool = False, random_model: str = "tiny"
 ) -> tuple[Path, dict[str, int], str]:
     """One episode of libero_spatial task 0 per method (``cases``: method -> extra CLI args),
-    each into ``folder/<method>.sqlite``; returns (folder, exit code per method, the log)."""
+    each into ``folder/<method>.sqlite``; returns (folder, exit code per method, the log).
+    ``random_model``: the ``--random-model`` name (``"openvla-tiny"``: the original OpenVLA)."""
     env = {k: v for k, v in os.environ.items() if k != "TEAM_VLA_DEBUG"}
     proc = subprocess.run(
-        [sys.executable, "-c", DRIVER, json.dumps(cases), str(folder), str(max_steps), "1" if one_thread else "0"],
+        [sys.executable, "-c", DRIVER, json.dumps(cases), str(folder), str(max_steps), "1" if one_thread else "0",
+         random_model],
         cwd=folder, env=env, capture_output=True, text=True, timeout=900,
     )
     codes = json.loads(proc.stdout.split("CODES ", 1)[1]) if "CODES " in proc.stdout else {}

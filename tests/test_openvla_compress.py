@@ -138,7 +138,9 @@ def test_openvla_team_preset_transfers_the_paper_settings(model) -> None:
 def test_openvla_readout_guides_add_the_last_prompt_token(model, inputs, monkeypatch) -> None:
     """The stage-2 guides: the task text (no action placeholders exist), plus the read-out
     (the last prompt token) with ``merge_guides="readout"``."""
-    import team_vla.compress.team as team_module
+    import importlib
+
+    team_module = importlib.import_module("team_vla.compress.team")  # team_vla.compress is also the function
 
     seen: dict[str, list[int]] = {}
     real = team_module.rank_by_guidance

@@ -240,18 +240,50 @@ def register(sub: Any) -> None:
     p.add_argument("--fallback-layers", type=int, default=None, help="decoder layers of the no-bf16 CPU fallback (4)")
     p.add_argument("--truncate-layers", type=int, default=None,
                    help="time the 7B width with only N decoder layers (labelled [TRUNCATED]; saves time)")
+    p.add_argument("--model", default="oft", help="oft (default) or openvla (the original OpenVLA: prefill and "
+                   "decode timed apart; float32 at the 7B width with --fallback-layers layers, default 4)")
     p.add_argument("--out", required=True, help="folder for bench.md, bench.json and the Figure 5 PNG")
     p.set_defaults(func=cmd_bench)
 
 
 def command_line(args: argparse.Namespace) -> str:
-    parts = ["team-vla", "bench", "--config", args.config, "--device", args.device]
+    parts = ["team-vla", "bench", "--model", getattr(args, "model", "oft"), "--config", args.config, "--device", args.device]
     for flag, value in (("--methods", args.methods), ("--dtype", args.dtype), ("--repeats", args.repeats),
                         ("--warmup", args.warmup), ("--fallback-layers", args.fallback_layers),
                         ("--truncate-layers", args.truncate_layers)):
         if value is not None:
             parts += [flag, str(value)]
     return " ".join(parts + ["--out", str(args.out)])
+
+
+def bench_openvla(args: argparse.Namespace, methods: list[str] | None) -> int:
+    """``--model openvla``: :func:`team_vla.bench.openvla_bench.run_openvla_bench`, JSON out."""
+    import json
+
+    from team_vla.bench.openvla_bench import OPENVLA_METHODS, run_openvla_bench
+    from team_vla.bench.output import out_dir
+    from team_vla.cli.common import log
+
+    if args.config != "full":
+        raise ValueError("--model openvla times the 7B width (--config full)")
+    dtype = {"float32": torch_dtype("float32"), None: torch_dtype("float32"), "bfloat16": torch_dtype("bfloat16")}
+    if args.dtype not in dtype:
+        raise ValueError(f"--dtype {args.dtype!r}: expected float32 or bfloat16 for --model openvla")
+    out = out_dir(args.out)
+    result = run_openvla_bench(layers=args.fallback_layers or 4, repeats=args.repeats, warmup=args.warmup,
+                               methods=methods or OPENVLA_METHODS, dtype=dtype[args.dtype], device=args.device, log=log)
+    result["command"] = command_line(args)
+    path = Path(out) / "bench_openvla.json"
+    path.write_text(json.dumps(result, indent=2))
+    print(json.dumps(result, indent=2))
+    print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+def torch_dtype(name: str) -> Any:
+    import torch
+
+    return getattr(torch, name)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -273,6 +305,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raise ValueError("--truncate-layers applies to --config full")
     check_device(args.device)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
+    model = getattr(args, "model", "oft")
+    if model not in ("oft", "openvla"):
+        raise ValueError(f"--model {model!r}: expected oft or openvla")
+    if model == "openvla":
+        return bench_openvla(args, methods)
     select_specs(methods)  # bad names fail before the model is built
     out = out_dir(args.out)
     result = run_bench(config=args.config, device=args.device, dtype=args.dtype, methods=methods, repeats=args.repeats,

@@ -23,7 +23,8 @@ def register(sub: Any) -> None:
     model = ev.add_mutually_exclusive_group(required=True)
     model.add_argument("--checkpoint", metavar="DIR", help="folder of an OpenVLA-OFT LIBERO checkpoint (read-only)")
     model.add_argument(
-        "--random-model", metavar="NAME", help="random weights, no files needed: 'tiny' (OFT), 'pi0-tiny', 'pi05-tiny'"
+        "--random-model", metavar="NAME", help="random weights, no files needed: 'tiny' (OFT), 'openvla-tiny' (original OpenVLA), 'pi0-tiny', "
+        "'pi05-tiny'"
     )
     model.add_argument(
         "--server", metavar="URL", action="append",
@@ -31,7 +32,11 @@ def register(sub: Any) -> None:
         "workers over several servers of the same policy",
     )
     ev.add_argument("--token-file", default=None, help="with --server: file holding the server's bearer token")
-    ev.add_argument("--model", default="oft", help="model family: 'oft' (default), 'pi0' or 'pi05' (openpi protocol)")
+    ev.add_argument(
+        "--model", default="oft",
+        help="model family: 'oft' (default), 'openvla' (the original OpenVLA: agent view, one action per query), "
+        "'pi0' or 'pi05' (openpi protocol)",
+    )
     ev.add_argument("--tokenizer", metavar="FILE", default=None, help="pi0: PaliGemma tokenizer.model if the folder has none")
     ev.add_argument(
         "--pi0-option", metavar="KEY=VALUE", action="append", default=None,
@@ -119,14 +124,17 @@ def validate_eval_args(args: argparse.Namespace) -> Any:
             raise CliError(f"--checkpoint {folder}: not a folder (expected the checkpoint directory)")
     from team_vla.eval.pi0_policy import PI0_MODELS, RANDOM_PI0_MODELS
 
-    if args.model not in ("oft",) + PI0_MODELS:
-        raise CliError(f"--model {args.model!r}: expected oft, {', '.join(PI0_MODELS)}")
-    if args.random_model is not None:
-        from team_vla.eval.policy import RANDOM_MODELS
+    from team_vla.eval.policy import RANDOM_MODELS, RANDOM_OPENVLA_MODELS
 
-        if args.random_model not in RANDOM_MODELS + RANDOM_PI0_MODELS:
+    if args.model not in ("oft", "openvla") + PI0_MODELS:
+        raise CliError(f"--model {args.model!r}: expected oft, openvla, {', '.join(PI0_MODELS)}")
+    if args.random_model is not None:
+        randoms = RANDOM_MODELS + RANDOM_OPENVLA_MODELS + RANDOM_PI0_MODELS
+        if args.random_model not in randoms:
+            raise CliError(f"--random-model {args.random_model!r}: expected one of {', '.join(randoms)}")
+        if args.model == "openvla" and args.random_model not in RANDOM_OPENVLA_MODELS:
             raise CliError(
-                f"--random-model {args.random_model!r}: expected one of {', '.join(RANDOM_MODELS + RANDOM_PI0_MODELS)}"
+                f"--model openvla with --random-model {args.random_model!r}: expected {', '.join(RANDOM_OPENVLA_MODELS)}"
             )
     pi0_family = args.model in PI0_MODELS or (args.random_model or "").startswith("pi0")
     if pi0_family and args.unnorm_key is not None:
@@ -213,6 +221,7 @@ def eval_here(args: argparse.Namespace, plan: Any) -> Any:
             )
         else:
             policy = build_policy(
+                family=openvla_family(args),
                 suite=plan.suite,
                 checkpoint=args.checkpoint,
                 random_model=args.random_model,
@@ -237,6 +246,11 @@ def eval_here(args: argparse.Namespace, plan: Any) -> Any:
             )
     finally:
         store.close()
+
+
+def openvla_family(args: argparse.Namespace) -> str:
+    """'openvla' for the original OpenVLA (``--model openvla`` or ``--random-model openvla-tiny``), else 'oft'."""
+    return "openvla" if args.model == "openvla" or args.random_model == "openvla-tiny" else "oft"
 
 
 def eval_summary(suite: str, outcome: Any, db: Any) -> str:
