@@ -101,17 +101,18 @@ def openvla_golden_path() -> Path:
     return Path(env) if env else reference_path("openvla_golden")
 
 
+def present_golden(path: Path, what: str, env: str) -> Path:
+    """``path`` if it holds a golden README, else the test fails (never skips), naming ``env``."""
+    if not (path / "README.md").is_file():
+        pytest.fail(f"{what} golden data not found at {path}: put shared/ beside the repository or set {env}",
+                    pytrace=False)
+    return path
+
+
 @pytest.fixture(scope="session")
 def openvla_golden_dir() -> Path:
     """The OpenVLA golden folder; a test that needs it fails (never skips) when it is missing."""
-    path = openvla_golden_path()
-    if not (path / "README.md").is_file():
-        pytest.fail(
-            f"OpenVLA golden data not found at {path}: put shared/ beside the repository or set "
-            "TEAM_VLA_OPENVLA_GOLDEN_DIR",
-            pytrace=False,
-        )
-    return path
+    return present_golden(openvla_golden_path(), "OpenVLA", "TEAM_VLA_OPENVLA_GOLDEN_DIR")
 
 
 def write_openvla_case(golden: Path, case: str, folder: Path) -> Path:
@@ -188,13 +189,7 @@ def pi0_golden_path() -> Path:
 @pytest.fixture(scope="session")
 def pi0_golden_dir() -> Path:
     """The pi0 golden folder; a test that needs it fails (never skips) when it is missing."""
-    path = pi0_golden_path()
-    if not (path / "README.md").is_file():
-        pytest.fail(
-            f"pi0 golden data not found at {path}: put shared/ beside the repository or set TEAM_VLA_PI0_GOLDEN_DIR",
-            pytrace=False,
-        )
-    return path
+    return present_golden(pi0_golden_path(), "pi0", "TEAM_VLA_PI0_GOLDEN_DIR")
 
 
 @pytest.fixture(scope="session")

@@ -38,7 +38,7 @@ from team_vla.models.openvla_oft import checkpoint as ckpt
 from team_vla.models.openvla_oft.backbone import LayerKV, LlamaBackbone
 from team_vla.models.openvla_oft.config import PROMPT_END_TOKEN
 from team_vla.models.openvla_oft.image import TOWER_NORMS, frames_from_pixel_values
-from team_vla.models.openvla_oft.model import ProcessorSlot
+from team_vla.models.openvla_oft.model import ProcessorSlot, check_load_dtype, load_checked
 from team_vla.models.openvla_oft.projector import FusedProjector
 from team_vla.models.openvla_oft.recipe import random_model
 from team_vla.models.openvla_oft.sequence import PromptRow, split_prompts
@@ -152,22 +152,11 @@ class OpenVLA(ProcessorSlot, CompressorHost, nn.Module):
         the output (each tower's last block, the final norms, SigLIP's pool head) are skipped
         knowingly; anything else is an error naming it.
         """
-        if dtype not in (torch.float32, torch.bfloat16, torch.float16):
-            raise ValueError(f"dtype must be torch.float32, torch.bfloat16 or torch.float16, got {dtype}")
-        device = torch.device(device)
+        check_load_dtype(dtype)
         files = ckpt.locate_files(path, heads=False)
         config = OpenVLAConfig.from_json(files.config)
         stats = ckpt.read_statistics(files, config, proprio=False)
-        if unnorm_key is not None:
-            resolve_unnorm_key(stats, unnorm_key)
-        with torch.device("meta"):
-            model = cls(config)
-        ckpt.load_weights(model, files, dtype, device)
-        model.eval().requires_grad_(False)
-        model.norm_stats = stats
-        model.default_unnorm_key = unnorm_key
-        model._attach_folder_processor(files.folder)
-        return model
+        return load_checked(cls, config, files, stats, dtype, device, unnorm_key)  # type: ignore[no-any-return]
 
     # ------------------------------------------------------------------ low-level entry
     def forward(self, *args: Any, **kwargs: Any) -> OpenVLAOutput:

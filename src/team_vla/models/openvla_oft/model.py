@@ -41,7 +41,7 @@ from team_vla.models.openvla_oft.stats import (
 )
 from team_vla.models.openvla_oft.vision import FusedVisionBackbone
 
-__all__ = ["OFTOutput", "OpenVLAOFT", "ProcessorSlot", "model_names_shapes"]
+__all__ = ["OFTOutput", "OpenVLAOFT", "ProcessorSlot", "check_load_dtype", "load_checked", "model_names_shapes"]
 
 
 @dataclass
@@ -108,6 +108,30 @@ class ProcessorSlot:
             self._processor, self._processor_error = None, f"the checkpoint has no tokenizer: {e}"
         except ImportError as e:
             self._processor, self._processor_error = None, f"cannot import the OFT processor ({e})"
+
+
+def check_load_dtype(dtype: torch.dtype) -> None:
+    if dtype not in (torch.float32, torch.bfloat16, torch.float16):
+        raise ValueError(f"dtype must be torch.float32, torch.bfloat16 or torch.float16, got {dtype}")
+
+
+def load_checked(
+    cls: Any, config: OFTConfig, files: ckpt.CheckpointFiles, stats: dict[str, Any], dtype: torch.dtype,
+    device: str | torch.device, unnorm_key: str | None,
+) -> Any:
+    """``cls(config)`` built on the meta device, its tensors read strictly from ``files`` and
+    assigned (peak memory about one copy of the weights), in eval mode, with the statistics,
+    the default key (checked) and the folder's processor: both Prismatic families load so."""
+    if unnorm_key is not None:
+        resolve_unnorm_key(stats, unnorm_key)
+    with torch.device("meta"):
+        model = cls(config)
+    ckpt.load_weights(model, files, dtype, torch.device(device))
+    model.eval().requires_grad_(False)
+    model.norm_stats = stats
+    model.default_unnorm_key = unnorm_key
+    model._attach_folder_processor(files.folder)
+    return model
 
 
 class OpenVLAOFT(ProcessorSlot, CompressorHost, nn.Module):
@@ -181,22 +205,10 @@ class OpenVLAOFT(ProcessorSlot, CompressorHost, nn.Module):
         about one copy of the weights. Without tokenizer files the model still loads;
         :meth:`predict_action` then says which files are missing.
         """
-        if dtype not in (torch.float32, torch.bfloat16, torch.float16):
-            raise ValueError(f"dtype must be torch.float32, torch.bfloat16 or torch.float16, got {dtype}")
-        device = torch.device(device)
+        check_load_dtype(dtype)
         files = ckpt.locate_files(path)
         config = ckpt.read_config(files, num_images=num_images)
-        stats = ckpt.read_statistics(files, config)
-        if unnorm_key is not None:
-            resolve_unnorm_key(stats, unnorm_key)
-        with torch.device("meta"):
-            model = cls(config)
-        ckpt.load_weights(model, files, dtype, device)
-        model.eval().requires_grad_(False)
-        model.norm_stats = stats
-        model.default_unnorm_key = unnorm_key
-        model._attach_folder_processor(files.folder)
-        return model
+        return load_checked(cls, config, files, ckpt.read_statistics(files, config), dtype, device, unnorm_key)
 
     # ------------------------------------------------------------------ low-level entry
     def forward(self, *args: Any, **kwargs: Any) -> OFTOutput:
