@@ -26,3 +26,14 @@ def test_openvla_analytic_flops_equal_flop_counter_at_7b(seven_b) -> None:
     assert openvla_analytic_flops(seven_b, pruned).decode < a.decode
     print(f"\nOpenVLA-7B query at L={full}: {a.total / 1e12:.3f} TFLOP (prefill backbone {a.backbone / 1e12:.3f}, "
           f"6 decode steps {a.decode / 1e9:.1f} GFLOP, 7 LM-head rows {a.head / 1e9:.2f} GFLOP)")
+
+
+def test_openvla_report_pricing_of_stored_lengths() -> None:
+    """A stored run's mean lengths (here a 2-layer run) priced at the 7B: the full model is 100 %."""
+    from team_vla.bench.openvla_flops import at_depth, openvla_flops_percent_7b
+
+    assert at_depth([291, 100], 32) == [291] * 16 + [100] * 16
+    full = {"seq": [291.0, 291.0], "kv": [291.0, 291.0], "mlp": [291.0, 291.0], "visual_in": 256.0}
+    assert openvla_flops_percent_7b(full, kept_stage1=256.0) == pytest.approx(100.0, abs=1e-9)
+    pruned = {"seq": [131.0, 91.0], "kv": [131.0, 91.0], "mlp": [131.0, 91.0], "visual_in": 256.0}
+    assert 30 < openvla_flops_percent_7b(pruned, kept_stage1=96.0) < 100

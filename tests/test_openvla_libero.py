@@ -42,3 +42,9 @@ def test_openvla_cli_runs_a_real_capped_episode(episodes, method: str) -> None:
     else:
         assert row["kept_stage2_mean"] == 100
     assert row["latency_mean_ms"] > 0
+    # the report prices the query at OpenVLA-7B's shape (prefill + 6 decode steps + 7 LM-head rows)
+    from team_vla.eval.report import open_results, summarize
+
+    (run,) = summarize(open_results([db]))["runs"]
+    assert run["layer_lengths"]["visual_in"] == 256
+    assert 0 < run["flops_percent_7b"] < 100

@@ -71,7 +71,7 @@ def run_openvla_bench(
     from dataclasses import replace
 
     from team_vla import OpenVLA, OpenVLAConfig
-    from team_vla.bench.openvla_flops import openvla_analytic_flops, openvla_meta_model
+    from team_vla.bench.openvla_flops import at_depth, openvla_analytic_flops, openvla_meta_model
     from team_vla.bench.harness import make_inputs, paired_ratio, p90
 
     cfg = base if base is not None else OpenVLAConfig.full_size()
@@ -101,9 +101,9 @@ def run_openvla_bench(
     for name in specs:
         st = traces[name]
         seq = [r[0] for r in st.seq_len_per_layer]
-        # the trace of `layers` layers priced at 32: each of the 7B's layers like the last traced one
+
         def at_32(values: list[int]) -> list[int]:
-            return [values[min(i * len(values) // 32, len(values) - 1)] for i in range(32)]
+            return at_depth(values, 32)
 
         flops = openvla_analytic_flops(
             big, at_32(seq), at_32([r[0] for r in st.kv_len_per_layer]), at_32([r[0] for r in st.mlp_len_per_layer]),

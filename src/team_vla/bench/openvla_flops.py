@@ -11,7 +11,7 @@ at the 7B shape on the meta device (``tests/test_openvla_flops.py``).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 from torch import nn
@@ -19,7 +19,13 @@ from torch import nn
 from team_vla.bench.flops import llama_layer_flops, projector_flops, tower_dims, vit_flops
 from team_vla.bench.stage_flops import StageFlops, count_flops
 
-__all__ = ["openvla_meta_model", "openvla_analytic_flops", "openvla_counted_flops"]
+__all__ = [
+    "openvla_meta_model",
+    "openvla_analytic_flops",
+    "openvla_counted_flops",
+    "at_depth",
+    "openvla_flops_percent_7b",
+]
 
 
 def openvla_meta_model(config: Any) -> nn.Module:
@@ -67,6 +73,31 @@ def openvla_analytic_flops(
         head=2.0 * steps * text.hidden_size * text.vocab_size,
         decode=decode,
     )
+
+
+def at_depth(values: Sequence[float], depth: int) -> list[int]:
+    """A per-layer series of another depth, each of ``depth`` layers taking the traced layer
+    at the same relative depth (a 2-layer run priced at 32: layers 0-15 like layer 0)."""
+    n = len(values)
+    return [int(round(values[min(i * n // depth, n - 1)])) for i in range(depth)]
+
+
+def openvla_flops_percent_7b(layer_lengths: dict[str, Any], kept_stage1: float) -> float:
+    """FLOPs % of the full OpenVLA-7B query for a stored run's mean per-layer lengths
+    (``{"seq", "kv", "mlp", "visual_in"}``; the decode steps read the keys each prefill layer
+    attended to, ``kv``). The full prefill is the run's non-visual tokens plus its visual
+    input; a shallower run's layers are spread over the 32 (:func:`at_depth`). The
+    methods' own small matmuls are not included."""
+    from team_vla.models.openvla import OpenVLAConfig
+
+    model = openvla_meta_model(OpenVLAConfig.full_size())
+    depth = model.config.text.num_hidden_layers
+    seq = list(layer_lengths["seq"])
+    kv = list(layer_lengths.get("kv") or seq)
+    mlp = list(layer_lengths.get("mlp") or seq)
+    full = int(round(seq[0] - kept_stage1 + float(layer_lengths.get("visual_in") or 256)))
+    got = openvla_analytic_flops(model, at_depth(seq, depth), at_depth(kv, depth), at_depth(mlp, depth))
+    return 100.0 * got.total / openvla_analytic_flops(model, [full] * depth).total
 
 
 def openvla_counted_flops(model: nn.Module, seq_len_per_layer: list[int], steps: int | None = None) -> StageFlops:

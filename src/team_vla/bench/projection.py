@@ -226,8 +226,11 @@ def run_depth_of(model_id: str) -> int | None:
 
     ``random:tiny:seed=S`` is the tiny preset (2 layers) unless it carries ``:layers=N``;
     a checkpoint folder is the 7B (32); pi0 runs (``[openpi-libero]``, ``[pi0;...]``,
-    ``[pi05;...]``) are another model.
+    ``[pi05;...]``) and original-OpenVLA runs (``[openvla]``, priced by
+    ``bench.openvla_flops``) are another model.
     """
+    if "[openvla]" in model_id:
+        return None
     if "[openpi-libero]" in model_id or pi0_family_of(model_id) is not None:
         return None
     if model_id.startswith("random:"):
@@ -260,6 +263,12 @@ def run_flops_percent(method: str, config: dict[str, Any], model_id: str, kept_s
     family = pi0_family_of(model_id)
     if family is not None:
         return pi0_flops_percent(family, method, config, kept_stage1, layer_lengths)
+    if "[openvla]" in model_id:  # the original OpenVLA: prefill + 6 decode steps at its own 7B shape
+        if kept_stage1 is None or not (layer_lengths or {}).get("seq"):
+            return None
+        from team_vla.bench.openvla_flops import openvla_flops_percent_7b
+
+        return openvla_flops_percent_7b(dict(layer_lengths or {}), kept_stage1)
     depth = run_depth_of(model_id)
     if depth is None:
         return None
