@@ -247,7 +247,9 @@ def register(sub: Any) -> None:
 
 
 def command_line(args: argparse.Namespace) -> str:
-    parts = ["team-vla", "bench", "--model", getattr(args, "model", "oft"), "--config", args.config, "--device", args.device]
+    parts = ["team-vla", "bench", "--config", args.config, "--device", args.device]
+    if getattr(args, "model", "oft") != "oft":
+        parts[2:2] = ["--model", args.model]
     for flag, value in (("--methods", args.methods), ("--dtype", args.dtype), ("--repeats", args.repeats),
                         ("--warmup", args.warmup), ("--fallback-layers", args.fallback_layers),
                         ("--truncate-layers", args.truncate_layers)):
