@@ -112,6 +112,8 @@ def _with(**changes: Any) -> dict[str, Any]:
         ({"encoded": "{}", "state": 1}, "encoded", 422),
         ({"encoded": 5}, "encoded", 422),
         ({"encoded": "{oops"}, "encoded", 400),
+        # a lone surrogate in a nested key would have made the error itself unwritable (a 500)
+        (_with(state={"x\ud800": {"__numpy__": "!!", "dtype": "<f8", "shape": [0]}}), "state.x\\ud800", 422),
     ],
 )
 def test_bad_requests_name_their_field(payload: Any, field: str, status: int) -> None:
@@ -119,6 +121,7 @@ def test_bad_requests_name_their_field(payload: Any, field: str, status: int) ->
         _parse(payload)
     assert info.value.field == field and info.value.status == status
     assert info.value.as_json()["field"] == field and info.value.message
+    json.dumps(info.value.as_json(), ensure_ascii=False).encode("utf-8")  # as the app writes it
 
 
 # ---------------------------------------------------------------------- per-row compression

@@ -51,10 +51,16 @@ EXTENSION_KEYS = ("episode", "reset", "unnorm_key", "image_mode")
 _ALLOWED_KINDS = frozenset("biuf")
 
 
+def _printable(text: str) -> str:
+    """``text`` with lone surrogates escaped, so that it can be written as UTF-8 JSON."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
 class RequestError(ValueError):
     """A bad request: HTTP ``status``, the offending ``field`` and a message naming it."""
 
     def __init__(self, field: str, message: str, status: int = 422) -> None:
+        field, message = _printable(field), _printable(message)  # they may quote the client's text
         super().__init__(f"{field}: {message}")
         self.field, self.message, self.status = field, message, status
 
