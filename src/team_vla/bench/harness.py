@@ -119,18 +119,20 @@ def make_timer(device: torch.device) -> WallTimer | CudaEventTimer:
     return CudaEventTimer(device) if device.type == "cuda" else WallTimer()
 
 
-def run_once(model: Any, spec: Any, frames: Any, proprio: Any, timer: Any | None = None) -> tuple[float, Any]:
+def run_once(
+    model: Any, spec: Any, frames: Any, proprio: Any, timer: Any | None = None, instruction: str = INSTRUCTION
+) -> tuple[float, Any]:
     """Attach ``spec`` (None: the full model), run one ``predict_action``; (ms, stats)."""
     from team_vla import compress
 
     compress(model, spec)
     timer = timer or make_timer(model.device)
-    ms = timer.time_ms(lambda: model.predict_action(frames, INSTRUCTION, proprio, unnorm_key=UNNORM))
+    ms = timer.time_ms(lambda: model.predict_action(frames, instruction, proprio, unnorm_key=UNNORM))
     return ms, model.last_stats
 
 
-def instruction_tokens(model: Any) -> int:
-    return int(model.processor([make_inputs(0)[0]], [INSTRUCTION])["instruction_mask"].sum())
+def instruction_tokens(model: Any, instruction: str = INSTRUCTION) -> int:
+    return int(model.processor([make_inputs(0)[0]], [instruction])["instruction_mask"].sum())
 
 
 def method_flops(model: Any, spec: Any, stats: Any, n_instr: int) -> float:
@@ -170,6 +172,7 @@ def interleaved(
     proprio: Any,
     timer: Any | None = None,
     on_round: Callable[[int, int], None] | None = None,
+    instruction: str = INSTRUCTION,
 ) -> dict[str, Samples]:
     """``warmup`` untimed then ``repeats`` timed rounds over all ``specs`` (the model's
     compressor is detached at the end)."""
@@ -182,7 +185,7 @@ def interleaved(
     out = {k: Samples() for k in specs}
     for round_ in range(warmup + repeats):
         for name, spec in specs.items():
-            ms, st = run_once(model, spec, frames, proprio, timer)
+            ms, st = run_once(model, spec, frames, proprio, timer, instruction)
             out[name].stats = st
             if round_ < warmup:
                 continue
