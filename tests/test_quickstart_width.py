@@ -45,7 +45,7 @@ def test_the_lines_say_what_was_measured(measured: width.WidthSpeedup) -> None:
     assert (f"{measured.measured:.2f}x measured (rounds {min(measured.round_ratios):.2f}-"
             f"{max(measured.round_ratios):.2f}x), {measured.ideal:.2f}x FLOPs-ideal") in lines[3]
     assert lines[4].startswith("What it means: ") and "37.2 %" in lines[4]
-    assert f"{100 * measured.measured / measured.ideal:.0f} % of what their FLOPs promise" in lines[4]
+    assert f"{100 * measured.measured / measured.ideal:.0f} % of what its FLOPs promise" in lines[4]
     assert lines[5].startswith("Why the latency column above is not the speed-up: ")
 
 

@@ -136,8 +136,11 @@ def report_lines(r: WidthSpeedup, flops_percent_7b: float | None = None) -> list
     """What the quickstart prints: the setup, the timings, both ratios and what they mean."""
     full_med, team_med = statistics.median(r.full_ms), statistics.median(r.team_ms)
     where = "the 7B width" if (r.hidden, r.heads, r.mlp) == SEVEN_B_WIDTH else f"width {r.hidden}"
-    whole = f" (the report's FLOPs % @7B, {flops_percent_7b:.1f} %, prices all 32 layers and the towers)" if (
+    whole = f", and the report's FLOPs % @7B ({flops_percent_7b:.1f} %) prices all 32 layers and the towers" if (
         flops_percent_7b is not None) else ""
+    from team_vla.models.openvla_oft import OFTConfig
+
+    tiny_width = OFTConfig.tiny().text.hidden_size
     return [
         f"{r.layers} decoder layers at {where} (hidden {r.hidden}, {r.heads} heads, MLP {r.mlp}), {r.dtype}: "
         f"{r.dtype_reason}; vision towers tiny (same 2 x 256 patches)",
@@ -147,10 +150,11 @@ def report_lines(r: WidthSpeedup, flops_percent_7b: float | None = None) -> list
         f"(TEAM's own selection and merge included)",
         f"speed-up at {where}: {r.measured:.2f}x measured (rounds {min(r.round_ratios):.2f}-"
         f"{max(r.round_ratios):.2f}x), {r.ideal:.2f}x FLOPs-ideal",
-        f"What it means: cutting the visual tokens to TEAM's count makes these layers "
-        f"{r.measured:.2f}x faster on this CPU, {100 * r.measured / r.ideal:.0f} % of what their FLOPs promise; "
-        f"what does not shrink with the tokens (the action head, TEAM's own work, memory-bound steps) takes the rest"
+        f"What it means: cutting the visual tokens to TEAM's count makes a forward through these layers "
+        f"{r.measured:.2f}x faster on this CPU, {100 * r.measured / r.ideal:.0f} % of what its FLOPs promise (the gap "
+        f"is time that does not shrink with the tokens, and this machine's noise); the 7B runs the same kind of "
+        f"schedule ({r.merge_layer} of {r.layers} layers before the merge here, {PRESET_MERGE_LAYER} of 32 there)"
         + whole + ".",
-        "Why the latency column above is not the speed-up: the tiny model's layers are 128 wide, so its time is the "
-        "vision towers and Python overhead, and TEAM's own steps cost more than the tokens they save there.",
+        f"Why the latency column above is not the speed-up: the tiny model's layers are {tiny_width} wide, so its time "
+        "is the vision towers and Python overhead, and TEAM's own steps can cost more than the tokens they save there.",
     ]
