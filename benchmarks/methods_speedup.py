@@ -43,6 +43,13 @@ from team_vla.compress.api import make_options, registry
 from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
 
 
+#: the other published modes of a method, at their defaults, beside its default row (name -> method, options)
+VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "sparsevlm_v2_default": ("sparsevlm", {"version": "2.0"}),  # the code's USE_VERSION=2_0
+    "tome_codeorder_default": ("tome", {"order": "tome"}),  # survivors in ToMe's [unmerged A, B] order
+}
+
+
 def knob(method: str) -> str:
     return "r" if method == "tome" else "keep"
 
@@ -142,6 +149,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         specs[f"{method}_matched"] = default.replace(**{knob(method): value})
         matched[method] = {knob(method): value, "flops_fraction": frac}
         print(f"  {method}: matched {knob(method)}={value} -> {100 * frac:.1f} %", flush=True)
+    method_of = {f"{m}_{kind}": m for m in PEERS for kind in ("default", "matched")}
+    for name, (method, options) in VARIANTS.items():
+        specs[name], method_of[name] = make_options(method, **options).fit_to_depth(depth), method
     specs = {k: v for k, v in specs.items() if wanted(k)}
 
     # ---------------------------------------------------------------- interleaved rounds
@@ -175,7 +185,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         own = statistics.median(s["overhead"])
         row = {
             "config": name,
-            "method": "none" if spec is None else ("team" if isinstance(spec, TeamConfig) else name.rsplit("_", 1)[0]),
+            "method": "none" if spec is None else ("team" if isinstance(spec, TeamConfig) else method_of[name]),
             "options": None if spec is None else spec.to_dict(),
             "visual_tokens_per_layer": per_layer,
             "seq_len_per_layer": [r[0] for r in seq],

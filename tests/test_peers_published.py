@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -12,6 +13,7 @@ from team_vla.compress.base import SequenceState
 from team_vla.compress.layout import Role
 from team_vla.eval.policy import build_policy, fit_explicitly
 from team_vla.methods.efficientvla import EfficientVLAOptions
+from team_vla.methods.specprune import SpecPruneCompressor, SpecPruneOptions
 from team_vla.methods.sparsevlm import SparseVLMCompressor, SparseVLMOptions
 from team_vla.methods.tome import ToMeCompressor, ToMeOptions
 
@@ -154,3 +156,168 @@ def test_sparsevlm_versions_default_to_their_codes_counts_and_drop_at_least_one(
     c._raters = raters
     c.after_attention(0, probs, state)
     assert int(c.before_layer(1, state).layout.count(Role.VISUAL)[0]) == 15
+
+
+# ------------------------------------------------------------------ SpecPrune: per-step reference frame
+GRID4, PATCH = 4, 14
+
+
+def _step_frames(n: int) -> list[torch.Tensor]:
+    """(2, 3, 56, 56) frames F_0..F_{n-1}: a shared base, F_t with agent-view patch t replaced."""
+    g = torch.Generator().manual_seed(11)
+    base = torch.randint(1, 256, (2, 3, GRID4 * PATCH, GRID4 * PATCH), generator=g).float()
+    out = []
+    for t in range(n):
+        f = base.clone()
+        r, c = divmod(t % 16, GRID4)
+        f[0, :, r * PATCH : (r + 1) * PATCH, c * PATCH : (c + 1) * PATCH] = torch.randint(1, 256, (3, PATCH, PATCH), generator=g).float()
+        out.append(f)
+    return out
+
+
+def _state(frame: torch.Tensor) -> SequenceState:
+    from team_vla.compress.layout import TokenLayout
+
+    layout = TokenLayout.from_segments([segments(2, GRID4, 12, 6, 4)], GRID4)
+    return SequenceState(torch.zeros(1, layout.seq_len, 8), torch.arange(layout.seq_len)[None], layout,
+                         extras={"frames": frame[None]})
+
+
+def _code_prev_t(moved: float) -> int:
+    return min(int(-16 / 3 * moved / 6 + 22 / 3) + 3, 6)  # run_libero_eval.py L378-381
+
+
+@pytest.mark.parametrize("speed", [0.2, 0.5, 0.75, 0.9])
+def test_specprune_reference_is_the_step_frame_the_motion_picks(speed: float) -> None:
+    frames = _step_frames(9)  # F_0 (query), F_1..F_7 (steps without a query), F_8 (next query)
+    c = SpecPruneCompressor(SpecPruneOptions(velocity_switch=speed >= 0.4))  # slow: no switch, no re-plan
+    c.check_model(4)
+    c.begin(_state(frames[0]))
+    c.end(_state(frames[0]))
+    chunk = np.tile(np.array([speed, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]), (8, 1))
+    assert c.observe_actions(chunk) is None
+    for t in range(1, 8):
+        c.observe_step_frames(frames[t][None][0])
+    c.begin(_state(frames[8]))
+    moved = 8 * speed  # |sum of the executed translations|
+    prev_t = _code_prev_t(moved)
+    back = prev_t - 1  # replay_images[-prev_T]: the current frame is [-1]
+    assert c.stats.info["reference_steps_back"] == back and 1 <= back <= 5
+    # the moving patches are those that differ between F_8 and the reference F_{8 - back}
+    non_static = sorted(p for p in range(16) if not bool(c._static[0, p]))
+    assert non_static == sorted({8, 8 - back}) and not bool((~c._static[1]).any())
+
+
+def test_specprune_without_step_frames_says_how_to_fix_it() -> None:
+    frames = _step_frames(2)
+    c = SpecPruneCompressor(SpecPruneOptions())
+    c.check_model(4)
+    c.begin(_state(frames[0]))
+    c.end(_state(frames[0]))
+    c.observe_actions(np.tile(np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]), (8, 1)))
+    with pytest.raises(ValueError, match="observe_step_frames.*reference='query'"):
+        c.begin(_state(frames[1]))
+
+
+class _StillEnv:
+    def __init__(self) -> None:
+        from team_vla.eval.protocol import AGENT_VIEW_KEY, EEF_POS_KEY, EEF_QUAT_KEY, GRIPPER_QPOS_KEY, WRIST_VIEW_KEY
+
+        frame = np.zeros((32, 32, 3), np.uint8)
+        self.obs = {AGENT_VIEW_KEY: frame, WRIST_VIEW_KEY: frame, EEF_POS_KEY: np.zeros(3),
+                    EEF_QUAT_KEY: np.array([0.0, 0.0, 0.0, 1.0]), GRIPPER_QPOS_KEY: np.zeros(2)}
+        self.steps = 0
+
+    def seed(self, seed: int) -> None:
+        pass
+
+    def reset(self) -> dict:
+        return self.obs
+
+    def set_init_state(self, state: np.ndarray) -> dict:
+        return self.obs
+
+    def step(self, action: list[float]) -> tuple[dict, float, bool, dict]:
+        self.steps += 1
+        return self.obs, 0.0, False, {}
+
+
+class _ReplanningPolicy:
+    """Wants every step's frames; its method re-plans after 3 actions of the first chunk."""
+
+    needs_step_frames = True
+
+    def __init__(self) -> None:
+        self.queries, self.frames, self.plans = 0, 0, [3, None]
+
+    def reset(self) -> None:
+        pass
+
+    def query(self, inputs, instruction):
+        from team_vla.eval.policy import QueryResult
+
+        self.queries += 1
+        return QueryResult(np.zeros((8, 7)), 1.0)
+
+    def observe_frame(self, inputs) -> None:
+        self.frames += 1
+
+    def observe_chunk(self, actions) -> int | None:
+        return self.plans.pop(0) if self.plans else None
+
+
+def test_the_rollout_hands_step_frames_over_and_applies_the_replan() -> None:
+    from team_vla.eval.rollout import run_episode
+
+    env, policy = _StillEnv(), _ReplanningPolicy()
+    result = run_episode(env, policy, "open the drawer", np.zeros(3), seed=0, max_steps=10, num_noops=1)
+    # query at step 0, 3 actions (re-plan), query at step 3, then 8 actions cut by max_steps
+    assert result.num_queries == 2 and result.steps == 10 and env.steps == 1 + 10
+    assert policy.frames == 10 - 2  # every executed step without a query
+
+
+def test_the_server_takes_step_frames_from_observe_requests_and_answers_the_replan() -> None:
+    import json
+
+    from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
+
+    import json_numpy
+
+    import team_vla
+    from team_vla.serve.engine import Batcher, Engine
+    from team_vla.serve.wire import parse_request
+
+    rng = np.random.default_rng(5)
+    obs = [{"full_image": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+            "wrist_image": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+            "state": np.zeros(8), "instruction": "open the drawer", "episode": "e"} for _ in range(3)]
+
+    def request(o: dict, **kw) -> object:
+        return parse_request(json.dumps({**json.loads(json_numpy.dumps(o)), **kw}).encode(), num_images=2, proprio_dim=8)
+
+    tiny = OpenVLAOFT.random(OFTConfig.tiny(), seed=0)
+    team_vla.compress(tiny, SpecPruneOptions())
+    engine = Engine(tiny, "libero_spatial_no_noops")
+    batcher = Batcher(engine, max_batch=1, max_wait_s=0.0)
+    batcher.start()
+    try:
+        first = batcher.submit(request(obs[0])).result(timeout=60)
+        served = engine.sessions.get("e", False)
+        # the server ran the velocity switch on its answer, as a local policy does before executing it
+        local = SpecPruneCompressor(served.options)
+        assert first.execute == local.observe_actions(first.actions)
+        n = first.execute or len(first.actions)
+        from dataclasses import replace
+
+        for o in obs[1:2] * (n - 1):
+            assert batcher.submit(replace(request(o), observe=True)).result(timeout=60) is None
+        assert served._step_frames == n - 1
+        torch.testing.assert_close(served._buffer[-1], tiny.step_frames([obs[1]["full_image"], obs[1]["wrist_image"]]).to(torch.uint8))
+        batcher.submit(request(obs[2])).result(timeout=60)
+        info = tiny.last_stats.info
+        assert info["steps_since_query"] == n
+        prev_t = max(2, _code_prev_t(info["moved"]))  # our clamp at 2 (the code's formula goes below)
+        expected_back = prev_t - 1 if 1 + n >= prev_t else 0
+        assert info["reference_steps_back"] == expected_back
+    finally:
+        batcher.stop()

@@ -55,7 +55,7 @@ sys.exit(cli.main(sys.argv[1:]))
 """
 
 
-def _eval(tmp_path: Path, name: str, *args: str) -> tuple[np.ndarray, dict[str, Any], str]:
+def _eval(tmp_path: Path, name: str, *args: str, max_steps: int = 16) -> tuple[np.ndarray, dict[str, Any], str]:
     driver = tmp_path / "driver.py"
     driver.write_text(DRIVER)
     env = {k: v for k, v in os.environ.items() if k != "TEAM_VLA_DEBUG"}
@@ -64,7 +64,7 @@ def _eval(tmp_path: Path, name: str, *args: str) -> tuple[np.ndarray, dict[str, 
     db = tmp_path / f"{name}.sqlite"
     proc = subprocess.run(
         [sys.executable, str(driver), "eval", "--suite", "libero_spatial", "--tasks", "0", "--trials", "1",
-         "--max-steps", "16", "--no-progress", "--db", str(db), *args],
+         "--max-steps", str(max_steps), "--no-progress", "--db", str(db), *args],
         env=env, cwd=tmp_path, capture_output=True, text=True, timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -90,3 +90,21 @@ def test_eval_against_a_served_model_equals_a_local_run(tmp_path: Path) -> None:
     assert {k: served_row[k] for k in SAME} == {k: local_row[k] for k in SAME}
     assert served_row["status"] == "finished" and served_row["steps"] == 16 and served_row["num_queries"] == 2
     assert 0 < served_row["kept_stage1_mean"] < 512 and served_row["latency_mean_ms"] > 0
+
+
+def test_specprune_served_takes_every_steps_frames_and_equals_a_local_run(tmp_path: Path) -> None:
+    """SpecPrune compares a query with an env-step frame 1-5 steps back: the served eval posts
+    every executed step's frames to /observe, so the second query prunes as a local run does."""
+    server = ServerProcess("--random-model", "tiny", "--method", "specprune")
+    try:
+        assert PolicyClient(server.url).info()["needs_step_frames"] is True
+        served_actions, served_row, _ = _eval(tmp_path, "served", "--server", server.url, max_steps=9)
+        health = PolicyClient(server.url).health()
+    finally:
+        assert server.terminate() == 0
+    local_actions, local_row, _ = _eval(tmp_path, "local", "--random-model", "tiny", "--method", "specprune",
+                                        max_steps=9)
+    assert served_row["error_type"] is None and local_row["error_type"] is None, served_row["error_message"]
+    assert served_row["num_queries"] == local_row["num_queries"] >= 2 and health["answered"] == served_row["num_queries"]
+    assert np.array_equal(served_actions, local_actions)
+    assert {k: served_row[k] for k in SAME} == {k: local_row[k] for k in SAME}  # kept tokens included

@@ -97,6 +97,8 @@ def test_cli_runs_a_two_query_libero_episode_with_each_temporal_method(episodes,
     assert "libero_spatial: 0/1 successful" in section
     (row,) = episode_rows(folder / f"{method}.sqlite")
     assert row["status"] == "finished" and row["steps"] == 9 and row["num_queries"] == 2
+    # specprune compares with env-step frames: without the 7 steps' frames its second query raises
+    assert row["error_type"] is None, row["error_message"]
     assert row["method"] == method and row["latency_mean_ms"] > 0
     assert json.loads(row["config_json"]) == json.loads(json.dumps(fit_to_depth(make_options(method), 2).to_dict()))
     assert 0 < row["kept_stage2_mean"] <= 512

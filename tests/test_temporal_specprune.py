@@ -67,7 +67,7 @@ def ids(state: SequenceState, view: int) -> list[int]:
 
 def test_static_stage_keeps_moving_patches_and_the_attention_protected_ones() -> None:
     a, b = frame_pair({0: [0, 1], 1: [5]})
-    opts = SpecPruneOptions(protect_coarse=(1, 1))
+    opts = SpecPruneOptions(protect_coarse=(1, 1), reference="query")  # the previous query's frame
     c = SpecPruneCompressor(opts)
     c.check_model(4)
     first = state_with(a)
@@ -100,7 +100,7 @@ def test_static_stage_keeps_moving_patches_and_the_attention_protected_ones() ->
 def test_prompt_rows_of_layers_0_and_1_follow_the_code() -> None:
     """Layer 0 reads prompt tokens [9:-1], layer 1 [10:]: attention from other rows changes nothing."""
     a, b = frame_pair({0: [0], 1: [0]})
-    c = SpecPruneCompressor(SpecPruneOptions(protect_coarse=(1, 1)))
+    c = SpecPruneCompressor(SpecPruneOptions(protect_coarse=(1, 1), reference="query"))
     c.check_model(4)
     c.begin(state_with(a))
     c.end(state_with(a))
@@ -123,7 +123,7 @@ def test_unrelated_frames_prune_nothing_and_are_the_plain_model_bit_for_bit() ->
     prop = torch.zeros(1, 8)
     team_vla.compress(model, None)
     full = model.forward_tokens(proc[1]["input_ids"], proc[1]["pixel_values"], prop)
-    team_vla.compress(model, SpecPruneOptions())
+    team_vla.compress(model, SpecPruneOptions(reference="query"))  # two queries, no env steps between
     first = model.forward_tokens(proc[0]["input_ids"], proc[0]["pixel_values"], prop)
     assert model.last_stats.info["static"] == [200, 200]  # first query: the frame against itself
     assert model.last_stats.seq_len_per_layer[1][0] < model.last_stats.seq_len_per_layer[0][0]
@@ -228,14 +228,17 @@ def test_synthetic_history_drives_the_mode_of_the_next_query() -> None:
     c.begin(state_with(a))
     c.end(state_with(a))
     fast = np.stack([act(0.6)] * 7 + [act(0.1)])  # slows down at the last step of the chunk
-    c.observe_actions(fast)
+    assert c.observe_actions(fast) is None  # the whole chunk runs
     assert c.mode == PRECISE and c._replans == 0  # entered with the queue empty: no re-plan
+    for _ in range(7):  # the 7 steps between the queries hand their frames over
+        c.observe_step_frames(a[0])
     c.begin(state_with(b))
     info = c.stats.info
     assert info["mode"] == PRECISE and info["steps_since_query"] == 8
     assert info["moved"] == pytest.approx(4.3) and info["reference_prev_t"] == reference_prev_t(4.3)
-    c.observe_actions(np.stack([act(0.0, 0.0, 0.3)] + [act(0.1)] * 7))  # z up: coarse, then precise with 6 queued
-    assert c.mode == PRECISE and c._replans == 1
+    # z up: coarse, then precise with 6 queued: the code clears the queue, 2 actions run
+    assert c.observe_actions(np.stack([act(0.0, 0.0, 0.3)] + [act(0.1)] * 7)) == 2
+    assert c.mode == PRECISE and c._replans == 1 and c._steps == 2
     c.reset()
     assert c.mode == COARSE and c._prev_frames is None
 

@@ -118,7 +118,10 @@ def run_consecutive(model: Any, args: Any, label: str) -> dict[str, Any]:
         name, team = next((k, v) for k, v in team_configs(196, 80).items() if k.startswith("paper_budget"))
         specs[f"team_{name}"] = team if depth > 16 else team.replace(merge_layer=depth // 2)
     for method in METHODS:
-        specs[f"{method}_default"] = make_options(method).fit_to_depth(depth)
+        # the recorded episode holds the query frames only, and ran whole chunks: SpecPrune
+        # compares with the previous query's frame and does not re-plan here (labelled in its options)
+        fixed = {"reference": "query", "replan": False} if method == "specprune" else {}
+        specs[f"{method}_default"] = make_options(method, **fixed).fit_to_depth(depth)
     n_instr = int(model.processor([[data["agent"][0], data["wrist"][0]]], [instruction])["instruction_mask"].sum())
     rows: dict[str, dict[str, list[Any]]] = {k: {"ms": [], "flops": [], "own_ms": [], "state_bytes": [], "visual": [],
                                                   "info": []} for k in specs}

@@ -41,6 +41,12 @@ Hooks that a method needs, and what the model promises in return:
   ``CompressionStats.state_bytes``.
 * ``observe_actions``: the policy hands over the actions it is about to execute (env units),
   for methods whose next query depends on the robot's motion (SpecPrune-VLA's velocity switch).
+  It may return how many of them to execute before the next query (SpecPrune-VLA's re-plan on
+  entering precise mode); None (every method but that one) executes them all, as before.
+* ``needs_step_frames`` + ``observe_step_frames``: a method that compares a query's frames
+  with those of an earlier *env step* (SpecPrune-VLA's per-step buffer, 1-5 steps back) gets
+  the frames of every executed step at which no query ran, from the LIBERO rollout and, over
+  ``POST /observe``, from an ``eval --server`` client; other methods are never called.
 """
 
 from __future__ import annotations
@@ -183,6 +189,9 @@ class Compressor:
     #: the model recovers them from its pixel values only then, and a model that cannot
     #: (``CompressorHost.passes_frames`` False) refuses the method when it is attached
     needs_frames: bool = False
+    #: True if the method also reads the frames of the env steps between its queries
+    #: (:meth:`observe_step_frames`); the rollout then processes every step's observation
+    needs_step_frames: bool = False
 
     def __init__(self) -> None:
         self.stats = CompressionStats()
@@ -221,8 +230,15 @@ class Compressor:
         key_valid)`` over another key set of S_k positions with its (B, S_k) bool validity."""
         return key, value
 
-    def observe_actions(self, actions: Any) -> None:
-        """The (K, action_dim) actions, env units, the policy will execute before its next query."""
+    def observe_actions(self, actions: Any) -> int | None:
+        """The (K, action_dim) actions, env units, the policy will execute before its next query;
+        returns how many of them to execute (the rest are dropped and the policy re-queries),
+        None for all of them."""
+        return None
+
+    def observe_step_frames(self, frames: Tensor) -> None:
+        """(V, 3, H, W) 0-255 frames of an env step executed without a query (the frames a query
+        at that step would have seen), for a method with ``needs_step_frames``."""
 
     def end(self, state: SequenceState) -> None:
         """Called after the last layer (before the final norm)."""

@@ -130,6 +130,22 @@ class OFTPolicy:
         if compressor is not None:
             compressor.reset()
 
+    @property
+    def needs_step_frames(self) -> bool:
+        """Whether the method wants the frames of the env steps between queries."""
+        return bool(getattr(getattr(self.model, "compressor", None), "needs_step_frames", False))
+
+    def observe_frame(self, inputs: PolicyInput) -> None:
+        """An executed env step without a query: its frames to the method (``needs_step_frames``)."""
+        self.model.observe_step(inputs.images)
+
+    def observe_chunk(self, actions: np.ndarray) -> int | None:
+        """The actions the rollout is about to execute, to methods that follow the robot's motion
+        (SpecPrune-VLA's velocity switch); returns how many to execute before re-querying (its
+        re-plan), None for all."""
+        observe = getattr(getattr(self.model, "compressor", None), "observe_actions", None)
+        return observe(actions) if observe is not None else None
+
     def predict(self, inputs: PolicyInput, instruction: str) -> np.ndarray:
         """The model's un-normalised (K, 7) actions for one observation."""
         return self.model.predict_action(
@@ -145,9 +161,6 @@ class OFTPolicy:
         s1, s2 = kept_tokens(stats)
         timings = dict(getattr(stats, "timings_ms", {}) or {})
         chunk = check_chunk(actions)
-        observe = getattr(getattr(self.model, "compressor", None), "observe_actions", None)
-        if observe is not None:  # methods that follow the robot's motion (SpecPrune-VLA's velocity switch)
-            observe(chunk)
         return QueryResult(chunk, latency, s1, s2, timings, layer_lengths(stats), visual_tokens_in(stats))
 
 

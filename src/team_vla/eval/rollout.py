@@ -128,6 +128,8 @@ def run_episode(
 
         queue: deque[np.ndarray] = deque()
         transform = getattr(policy, "action_transform", gripper_transform)  # pi0: actions sent as predicted
+        step_frames = bool(getattr(policy, "needs_step_frames", False))  # SpecPrune-VLA's per-step buffer
+        observe_chunk = getattr(policy, "observe_chunk", None)
         while result.steps < max_steps:
             if on_frame is not None:
                 on_frame(obs[AGENT_VIEW_KEY])
@@ -135,6 +137,9 @@ def run_episode(
                 q = policy.query(policy_input(obs), instruction)
                 checkpoint()
                 chunk = q.actions if open_loop_steps is None else q.actions[:open_loop_steps]
+                execute = observe_chunk(chunk) if observe_chunk is not None else None
+                if execute is not None:  # the method re-plans after these (SpecPrune-VLA entering precise mode)
+                    chunk = chunk[:execute]
                 queue.extend(chunk)
                 result.latencies_ms.append(q.latency_ms)
                 if q.kept_stage1 is not None:
@@ -147,6 +152,8 @@ def run_episode(
                     result.visual_in.append(q.visual_in)
                 for k, v in q.timings_ms.items():
                     result.timings_ms[k] = result.timings_ms.get(k, 0.0) + float(v)
+            elif step_frames:
+                policy.observe_frame(policy_input(obs))  # type: ignore[attr-defined]
             action = transform(queue.popleft())
             obs, _, done, _ = env.step(action.tolist())
             checkpoint()  # a Ctrl-C requested during the step stops here (the episode is rerun)

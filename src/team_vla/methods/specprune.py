@@ -31,15 +31,26 @@ From the authors' OpenVLA-OFT code (``alexwhz-sjtu/SpecPrune-VLA`` @d3b06ed, see
 
 Choices and deviations, on purpose:
 
-* Reference frame: the code keeps a buffer of every env step's frame and compares with the one
-  ``replay_images[-prev_T]``, ``prev_T = clamp(int(22/3 - 8m/9) + 3, 2, 6)`` (m = |sum of a[0:3]|
-  since the last query; :func:`reference_prev_t`). A compressor sees only the frames of its queries, so
-  the reference here is the previous *query's* frame (8 env steps back under the protocol);
-  ``prev_T`` is computed and reported in ``last_stats.info``. The episode's first query compares
-  the frame with itself, as the code does (every patch is static: maximal pruning).
-* The code re-plans (clears the action queue) when entering precise mode with actions still
-  queued; our rollout executes each chunk open loop, so that re-plan is not applied (the
-  mode still switches).
+* Reference frame (``reference="step"``, the code's): the code keeps every env step's frame
+  (``run_libero_eval.py`` L372-373, appended before the query) and compares with
+  ``replay_images[-prev_T]``, ``prev_T = min(int(-16/3 * m / 6 + 22/3) + 3, 6)`` with m = |sum of
+  the executed a[0:3] since the last query| (L378-388, the sum reset at each query L410):
+  1 to 5 steps back, fewer when the robot moved more; the episode's first query, or one with
+  fewer than ``prev_T`` frames so far, compares the frame with itself (L383-385: every patch is
+  static, maximal pruning). The frames of the steps between queries come through
+  ``observe_step_frames`` (``needs_step_frames``: the LIBERO rollout and ``eval --server`` hand
+  them over); a query after several executed steps with none of their frames is an error
+  naming the fix. Our clamp at 2 (:func:`reference_prev_t`): the code's formula goes to 1 and
+  below for m >= ~10.5, which would compare with the current or the episode's first frames, a
+  plain bug (its comment says "prev_T ~ (2, 6)"). ``reference="query"`` compares with the
+  previous query's frame instead (before 2026-12-17 the only mode; 8 env steps back under OFT's
+  chunking).
+* Re-plan (``replan=True``, the code's, L447-454): entering precise mode with actions still
+  queued clears the queue, so the policy re-queries at the next step. The velocity switch
+  depends on the actions alone, so ``observe_actions`` runs it over the chunk about to be
+  executed and returns how many of them to execute; the rollout (and the server, in its
+  answer's stats) stops the chunk there. Every other method returns None: their protocol is
+  unchanged. ``replan=False`` executes whole chunks (counted in ``info["replans_skipped"]``).
 * The code's layer-1 top-k are ranks within the kept subset used as patch ids (its bug); here
   they are the kept patches' real ids. The dynamic scores follow each token (the code indexes
   them by slot) and BOS is protected like every non-visual token.
@@ -52,25 +63,35 @@ Choices and deviations, on purpose:
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from team_vla.compress.api import register_method
-from team_vla.compress.base import Compressor, SequenceState, Timer
+from team_vla.compress.base import SequenceState, Timer
 from team_vla.compress.layout import Role
 from team_vla.methods.options import (
     MethodOptions,
     check_bool,
+    check_choice,
     check_float,
     check_int,
     check_layers,
     coerce_tuple,
     fit_layer,
 )
-from team_vla.methods.temporal import check_single_sample, frames_of, patch_cosine, static_patches, tensor_bytes
+from team_vla.methods.temporal import (
+    FrameDiffCompressor,
+    check_single_sample,
+    frames_of,
+    patch_cosine,
+    static_patches,
+    tensor_bytes,
+)
 
 COARSE, PRECISE = "coarse", "precise"
 
@@ -89,6 +110,9 @@ class SpecPruneOptions(MethodOptions):
         its scoring layers, cut layers (the cut follows each), kept share, visual floor (60) and
         update rate (0.2).
     velocity_switch: the coarse/precise controller (on in the release).
+    reference: "step" (the code: an env-step frame 1-5 steps back, by the motion since the
+        last query) or "query" (the previous query's frame).
+    replan: stop the chunk where precise mode is entered with actions queued (the code).
     """
 
     threshold: float = 0.986
@@ -105,6 +129,8 @@ class SpecPruneOptions(MethodOptions):
     dynamic_min_visual: int = 60
     dynamic_decay: float = 0.2
     velocity_switch: bool = True
+    reference: Literal["step", "query"] = "step"
+    replan: bool = True
 
     def __post_init__(self) -> None:
         for name in ("protect_coarse", "protect_precise", "dynamic_score_layers", "dynamic_prune_layers"):
@@ -127,6 +153,8 @@ class SpecPruneOptions(MethodOptions):
         check_int("dynamic_min_visual", self.dynamic_min_visual, 0)
         check_float("dynamic_decay", self.dynamic_decay, 0.0, 1.0)
         check_bool("velocity_switch", self.velocity_switch)
+        check_choice("reference", self.reference, ("step", "query"))
+        check_bool("replan", self.replan)
 
     def fit_to_depth(self, depth: int) -> "SpecPruneOptions":
         layers = (*self.dynamic_score_layers, *self.dynamic_prune_layers)
@@ -236,18 +264,11 @@ def dynamic_keep(scores: Tensor, visual: Tensor, ratio: float, floor: int) -> tu
 
 
 # ----------------------------------------------------------------------------- compressor
-class SpecPruneCompressor(Compressor):
+class SpecPruneCompressor(FrameDiffCompressor):
     name = "specprune"
-    probs_beside_sdpa = True
-    needs_frames = True  # compares this query's frames with the previous one's
-
-    def __init__(self, options: SpecPruneOptions) -> None:
-        super().__init__()
-        if not isinstance(options, SpecPruneOptions):
-            raise ValueError(f"options must be SpecPruneOptions, got {type(options).__name__}")
-        self.options = options
-        self._depth = 32
-        self.reset()
+    options_type = SpecPruneOptions
+    options: SpecPruneOptions
+    _depth = 32  # the backbone depth, set by check_model
 
     def check_model(self, num_layers: int) -> None:
         o = self.options
@@ -257,16 +278,32 @@ class SpecPruneCompressor(Compressor):
                 raise ValueError(f"dynamic layers must be in [0, {num_layers - 1}], got {bad}")
         self._depth = num_layers
 
+    @property
+    def needs_step_frames(self) -> bool:  # type: ignore[override]
+        return self.options.reference == "step"
+
     def reset(self) -> None:
         """Forget the episode: frames, mode, motion since the last query."""
         self._prev_frames: Tensor | None = None
+        #: the code's replay_images, the last 6 (prev_T <= 6): every step's frames, queries' too
+        self._buffer: deque[Tensor] = deque(maxlen=6)
+        self._frames_seen = 0  # frames of this episode so far (len(replay_images))
+        self._step_frames = 0  # step frames handed over since the last query
         self.mode = COARSE
         self._moved = np.zeros(3)
         self._steps = 0
         self._replans = 0
 
-    def observe_actions(self, actions: object) -> None:
-        """Run the velocity switch over the actions about to be executed (the whole chunk)."""
+    def observe_step_frames(self, frames: Tensor) -> None:
+        """One executed env step's frames (no query at that step) into the per-step buffer."""
+        self._buffer.append(frames.to(torch.uint8))
+        self._frames_seen += 1
+        self._step_frames += 1
+
+    def observe_actions(self, actions: object) -> int | None:
+        """Run the velocity switch over the chunk about to be executed, one action at a time as
+        the code does after each executed step; with ``replan`` the chunk stops where precise
+        mode is entered with actions still queued: returns that count (None: all)."""
         chunk = np.asarray(actions, dtype=np.float64).reshape(-1, np.asarray(actions).shape[-1])
         for i, a in enumerate(chunk):
             self._moved += a[0:3]
@@ -274,6 +311,24 @@ class SpecPruneCompressor(Compressor):
             if self.options.velocity_switch:
                 self.mode, replan = velocity_switch(self.mode, a, queue_empty=i == len(chunk) - 1)
                 self._replans += int(replan)
+                if replan and self.options.replan:
+                    return i + 1
+        return None
+
+    def _reference(self, frames: Tensor) -> tuple[Tensor, int]:
+        """The frame to compare with and how many env steps back it is (0: the frame itself)."""
+        if self.options.reference == "query":
+            return (frames, 0) if self._prev_frames is None else (self._prev_frames.to(frames.dtype), self._steps)
+        prev_t = reference_prev_t(float(np.linalg.norm(self._moved)))
+        if self._prev_frames is not None and self._steps > 1 and self._step_frames == 0:
+            raise ValueError(
+                f"specprune (reference='step') compares with an env-step frame 1-5 steps back, but none of the "
+                f"{self._steps - 1} steps since the last query handed its frames over: call observe_step_frames at "
+                "every executed step without a query (the LIBERO rollout and eval --server do), or set reference='query'"
+            )
+        if self._prev_frames is None or self._frames_seen + 1 < prev_t:  # L383-385
+            return frames, 0
+        return self._buffer[-(prev_t - 1)].to(frames.dtype), prev_t - 1  # replay_images[-prev_T]
 
     # ------------------------------------------------------------------ per forward
     def begin(self, state: SequenceState) -> None:
@@ -289,7 +344,7 @@ class SpecPruneCompressor(Compressor):
         v, p = layout.num_views, layout.grid * layout.grid
         self._patch_pos = _patch_positions(state, v, p)
         with Timer(self.stats, "method.select", state.hidden.device):
-            reference = frames if self._prev_frames is None else self._prev_frames.to(frames.dtype)
+            reference, steps_back = self._reference(frames)
             self._static = static_patches(patch_cosine(frames, reference, layout.grid), o.threshold, cap).to(
                 state.hidden.device
             )
@@ -310,10 +365,13 @@ class SpecPruneCompressor(Compressor):
             "static": self._static.sum(dim=1).tolist(),
             "moved": float(np.linalg.norm(self._moved)),
             "reference_prev_t": reference_prev_t(float(np.linalg.norm(self._moved))),
+            "reference_steps_back": steps_back,
             "steps_since_query": self._steps,
-            "replans_skipped": self._replans,
+            ("replans_skipped" if not o.replan else "replans"): self._replans,
         }
-        self._moved, self._steps = np.zeros(3), 0
+        self._moved, self._steps, self._step_frames = np.zeros(3), 0, 0
+        self._buffer.append(self._frames_now)
+        self._frames_seen += 1
 
     @staticmethod
     def _full_len(state: SequenceState) -> int:
@@ -362,7 +420,8 @@ class SpecPruneCompressor(Compressor):
 
     def end(self, state: SequenceState) -> None:
         self._prev_frames = self._frames_now
-        self.stats.state_bytes = [tensor_bytes(self._prev_frames) + self._moved.nbytes]
+        held = self._prev_frames if self.options.reference == "query" else list(self._buffer)
+        self.stats.state_bytes = [tensor_bytes(held) + self._moved.nbytes]
 
 
 def _patch_positions(state: SequenceState, views: int, patches: int) -> Tensor:

@@ -7,7 +7,27 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from team_vla.compress.base import SequenceState
+from team_vla.compress.base import Compressor, SequenceState
+from team_vla.methods.options import MethodOptions
+
+
+class FrameDiffCompressor(Compressor):
+    """Base of the frame-difference methods (VLA-Cache, SpecPrune-VLA): they read the frames
+    of each forward, keep one episode's state (cleared by :meth:`reset`, which ``__init__``
+    calls), and compute their attention probabilities beside SDPA, so a query with nothing to
+    reuse or prune is the plain model bit for bit."""
+
+    probs_beside_sdpa = True
+    needs_frames = True  # compares this query's frames with an earlier one's
+    #: the options class the method takes (a ValueError names it otherwise)
+    options_type: type[MethodOptions] = MethodOptions
+
+    def __init__(self, options: MethodOptions) -> None:
+        super().__init__()
+        if not isinstance(options, self.options_type):
+            raise ValueError(f"options must be {self.options_type.__name__}, got {type(options).__name__}")
+        self.options = options
+        self.reset()
 
 
 def frames_of(state: SequenceState, method: str) -> Tensor:

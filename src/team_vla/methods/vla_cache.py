@@ -62,10 +62,11 @@ import torch
 from torch import Tensor
 
 from team_vla.compress.api import register_method
-from team_vla.compress.base import Compressor, SequenceState, Timer
+from team_vla.compress.base import SequenceState, Timer
 from team_vla.compress.layout import Role
 from team_vla.methods.options import MethodOptions, check_choice, check_float, check_int, check_layers, coerce_tuple, fit_layer
 from team_vla.methods.temporal import (
+    FrameDiffCompressor,
     check_single_sample,
     frames_of,
     patch_cosine,
@@ -155,17 +156,10 @@ def reusable_positions(static: Tensor, relevant: Tensor, positions: Tensor) -> T
 
 
 # ----------------------------------------------------------------------------- compressor
-class VLACacheCompressor(Compressor):
+class VLACacheCompressor(FrameDiffCompressor):
     name = "vla_cache"
-    probs_beside_sdpa = True
-    needs_frames = True  # compares this query's frames with the previous one's
-
-    def __init__(self, options: VLACacheOptions) -> None:
-        super().__init__()
-        if not isinstance(options, VLACacheOptions):
-            raise ValueError(f"options must be VLACacheOptions, got {type(options).__name__}")
-        self.options = options
-        self.reset()
+    options_type = VLACacheOptions
+    options: VLACacheOptions
 
     def check_model(self, num_layers: int) -> None:
         o = self.options

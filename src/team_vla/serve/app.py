@@ -1,4 +1,6 @@
-"""The FastAPI app: ``POST /act`` (official wire format), ``GET /health``, ``GET /info``.
+"""The FastAPI app: ``POST /act`` (official wire format), ``POST /observe`` (an executed env
+step's frames, for a method that keeps a per-step buffer: SpecPrune-VLA), ``GET /health``,
+``GET /info``.
 
 Every failure is JSON: ``{"error": ..., "field": ...}`` with a 4xx for the client's
 mistakes (400 malformed JSON, 401 no/wrong token, 408 body too slow, 409 episode state
@@ -22,6 +24,7 @@ import logging
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
+from dataclasses import replace
 from typing import Any, AsyncIterator, Awaitable, Callable
 
 from fastapi import FastAPI, Request
@@ -29,7 +32,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.requests import ClientDisconnect
 
 from team_vla.serve.engine import Answer, Batcher, DeadlineExceeded, ModelError, QueueFull
-from team_vla.serve.prepare import Preparer
+from team_vla.serve.prepare import Prepared, Preparer
 from team_vla.serve.limits import DEFAULT_BODY_TIMEOUT_S, DEFAULT_MAX_BODY, DEFAULT_WORKERS
 from team_vla.serve.wire import RequestError, encode_chunk
 
@@ -97,6 +100,13 @@ async def read_body(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
+def as_observation(prepared: Prepared) -> Prepared:
+    """The prepared ``/act`` body as a ``/observe`` request (frames only, of a known episode)."""
+    if prepared.request.episode is None:
+        raise RequestError("episode", "missing: a step's frames belong to an episode (the id its /act requests carry)")
+    return replace(prepared, request=replace(prepared.request, observe=True))
+
+
 def stats_header(answer: Answer) -> str:
     """Kept tokens and forward cost as compact JSON (a header the official client ignores)."""
     return json.dumps(
@@ -108,6 +118,7 @@ def stats_header(answer: Answer) -> str:
             "timings_ms": {k: round(v, 3) for k, v in answer.timings_ms.items()},
             "layer_lengths": answer.layer_lengths,
             "visual_in": answer.visual_in,
+            "execute": answer.execute,
         },
         separators=(",", ":"),
     )
@@ -154,8 +165,9 @@ def create_app(
     async def get_info() -> dict[str, Any]:
         return info
 
-    @app.post("/act")
-    async def act(request: Request) -> Response:
+    async def run(request: Request, observe: bool = False) -> tuple[Any, Any] | Response:
+        """Read, prepare, queue and await one request: (the prepared request, its answer), or
+        the error response."""
         loop = asyncio.get_running_loop()
         try:
             body = await asyncio.wait_for(read_body(request, max_body), body_timeout_s)
@@ -169,6 +181,8 @@ def create_app(
             return _error(err)
         try:
             prepared = await loop.run_in_executor(pool, preparer, body)
+            if observe:
+                prepared = as_observation(prepared)
             future = batcher.submit(prepared)
         except RequestError as err:
             return _error(err)
@@ -189,7 +203,7 @@ def create_app(
             log.info("a client hung up while its request waited (episode=%r)", prepared.request.episode)
             return Response(status_code=400)  # nobody reads it
         try:
-            answer: Answer = answer_future.result()
+            return prepared, answer_future.result()
         except RequestError as err:  # episode state expired
             return _error(err)
         except DeadlineExceeded as err:
@@ -200,9 +214,24 @@ def create_app(
                  "id": err.error_id},
                 status_code=500,
             )
+
+    @app.post("/act")
+    async def act(request: Request) -> Response:
+        done = await run(request)
+        if isinstance(done, Response):
+            return done
+        prepared, answer = done
         req = prepared.request
         content = encode_chunk(answer.actions, double_encoded=req.double_encoded, key=req.array_key)
         return JSONResponse(content, headers={STATS_HEADER: stats_header(answer)})
+
+    @app.post("/observe")
+    async def observe(request: Request) -> Response:
+        """An executed env step's frames for a method that keeps a per-step buffer (``GET /info``'s
+        ``needs_step_frames``): the body of an ``/act`` request with its episode id; answered on
+        the batcher's thread, in order with the episode's queries; ``{"observed": true}``."""
+        done = await run(request, observe=True)
+        return done if isinstance(done, Response) else JSONResponse({"observed": True})
 
     @app.exception_handler(Exception)
     async def internal(_: Request, exc: Exception) -> JSONResponse:

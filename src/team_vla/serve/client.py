@@ -120,6 +120,15 @@ class PolicyClient:
         self.last_stats = json.loads(stats) if stats else {}
         return decode_chunk(data)
 
+    def observe(self, images: Sequence[np.ndarray], instruction: str, state: Any, episode: str, *,
+                image_mode: str | None = None) -> None:
+        """Post an executed env step's frames (no query at that step) to ``/observe``, for a
+        served method that keeps a per-step buffer (``/info``'s ``needs_step_frames``);
+        ``image_mode`` as for :meth:`act` (the same as the episode's queries)."""
+        payload = build_payload(images, instruction, state, episode=episode, image_mode=image_mode,
+                                double_encode=self.double_encode)
+        self._request("POST", "/observe", json.dumps(payload).encode("utf-8"))
+
 
 class RemotePolicy:
     """The evaluation's ``Policy`` interface over a :class:`PolicyClient`.
@@ -129,10 +138,24 @@ class RemotePolicy:
     raw env frames, so every query says ``"image_mode": "raw"``.
     """
 
-    def __init__(self, client: PolicyClient, unnorm_key: str, info: Any) -> None:
+    def __init__(self, client: PolicyClient, unnorm_key: str, info: Any, needs_step_frames: bool = False) -> None:
         self.client, self.unnorm_key, self.info = client, unnorm_key, info
         self.episode: str | None = None
         self._first = True
+        self._instruction = ""
+        #: the served method reads every executed step's frames (SpecPrune-VLA): posted to /observe
+        self.needs_step_frames = needs_step_frames
+
+    def observe_frame(self, inputs: Any) -> None:
+        """An executed env step without a query: its frames to the server's episode state."""
+        if self.episode is not None:
+            self.client.observe(inputs.images, self._instruction, inputs.proprio, self.episode, image_mode="raw")
+
+    def observe_chunk(self, actions: Any) -> int | None:
+        """The server ran the method's motion accounting on the chunk it answered; how many of
+        its actions to execute (SpecPrune-VLA's re-plan), None for all."""
+        execute = self.client.last_stats.get("execute")
+        return None if execute is None else int(execute)
 
     def reset(self) -> None:
         self.episode = uuid.uuid4().hex
@@ -150,7 +173,7 @@ class RemotePolicy:
             image_mode="raw",
         )
         latency = (time.perf_counter() - t0) * 1e3
-        self._first = False
+        self._first, self._instruction = False, instruction
         stats = self.client.last_stats
         timings = {k: float(v) for k, v in (stats.get("timings_ms") or {}).items()}
         return QueryResult(check_chunk(chunk), latency, stats.get("kept_stage1"), stats.get("kept_stage2"), timings,
@@ -199,7 +222,7 @@ def remote_policy(url: str, *, suite: str, unnorm_key: str | None = None, token:
     model_id = info["model_id"] + (f"[unnorm={key}]" if key != default else "")
     pinfo = PolicyInfo(model_id, info["method"], info.get("preset"), dict(info.get("config") or {}),
                        str(info["device"]), str(info["dtype"]))
-    return RemotePolicy(client, key, pinfo)
+    return RemotePolicy(client, key, pinfo, needs_step_frames=bool(info.get("needs_step_frames", False)))
 
 
 # ---------------------------------------------------------------------- `team-vla eval --server`

@@ -66,6 +66,9 @@ class Answer:
     timings_ms: dict[str, float] = field(default_factory=dict)
     layer_lengths: LayerLengths | None = None  # this row's per-layer (tokens, keys, MLP tokens)
     visual_in: float | None = None  # this row's visual tokens before any method
+    #: how many of the chunk's actions to execute before the next request (SpecPrune-VLA's
+    #: re-plan on entering precise mode); None: all of them
+    execute: int | None = None
 
 
 class ModelError(RuntimeError):
@@ -256,6 +259,7 @@ class Engine:
         inputs["pixel_values"] = torch.stack([p.pixel_values for p in items])
         actions = self.model.predict_from_inputs(inputs, np.stack([r.state for r in requests]), key)
         forward_ms = (time.perf_counter() - t0) * 1e3
+        execute = observe_chunks(compressors, actions, shared)
         answers = []
         for i in range(len(requests)):
             stats = self.model.last_stats if shared else compressors[i].stats
@@ -263,8 +267,26 @@ class Engine:
             s1, s2 = kept_tokens(stats, row)
             timings = dict(getattr(self.model.last_stats, "timings_ms", {}) or {})
             answers.append(Answer(np.asarray(actions[i], dtype=np.float64), len(requests), forward_ms, s1, s2, timings,
-                                  layer_lengths(stats, row), visual_tokens_in(stats, row)))
+                                  layer_lengths(stats, row), visual_tokens_in(stats, row), execute[i]))
         return answers
+
+    def observe(self, prepared: Prepared) -> None:
+        """``POST /observe``: an executed env step's frames (prepared as a query's) to that
+        episode's method, if it keeps a per-step buffer (``needs_step_frames``: SpecPrune-VLA)."""
+        request = prepared.request
+        compressor = self.sessions.get(request.episode, request.reset)
+        if getattr(compressor, "needs_step_frames", False):
+            compressor.observe_step_frames(self.model.pixel_frames(prepared.pixel_values[None]))
+
+
+def observe_chunks(compressors: Sequence[Compressor], actions: np.ndarray, shared: bool) -> list[int | None]:
+    """Hand each row's answered chunk to its episode's method, as the local policy does before
+    executing it (SpecPrune-VLA's velocity switch); per row, how many actions to execute."""
+    if shared:
+        if len(actions) != 1:
+            return [None] * len(actions)  # a stateless method shared by several rows: no motion state
+        return [compressors[0].observe_actions(np.asarray(actions[0]))]
+    return [c.observe_actions(np.asarray(a)) for c, a in zip(compressors, actions)]
 
 
 @dataclass
@@ -418,6 +440,9 @@ class Batcher:
 
     def _run(self, batch: list[_Item]) -> None:
         live = self._live(batch)
+        for item in [i for i in live if i.request.observe]:  # frames only, in arrival order on this thread
+            live.remove(item)
+            self._observe(item)
         if not live:
             return
         try:
@@ -433,6 +458,17 @@ class Batcher:
             item.future.set_result(answer)
         if live:
             self._count(len(live), answers[0].forward_ms)
+
+    def _observe(self, item: _Item) -> None:
+        try:
+            self.engine.observe(item.prepared)
+        except RequestError as err:  # e.g. the episode's state expired (409)
+            item.future.set_exception(err)
+            return
+        except Exception:
+            self._fail(item)
+            return
+        item.future.set_result(None)
 
     def _run_alone(self, item: _Item) -> None:
         try:

@@ -117,6 +117,8 @@ def server_info(policy: Any, engine: Any, opts: ServeOptions) -> dict[str, Any]:
         "state": {"max_episodes": opts.max_episodes, "max_bytes": opts.state_bytes, "ttl_s": opts.state_ttl_s,
                   "stateless": engine.sessions.stateless},
         "auth": opts.token is not None,
+        # the method compares with env-step frames between queries: a client posts them to /observe
+        "needs_step_frames": bool(getattr(policy.model.compressor, "needs_step_frames", False)),
     }
 
 

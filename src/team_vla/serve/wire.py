@@ -165,6 +165,7 @@ class ActRequest:
     double_encoded: bool = False
     array_key: str = NUMPY_KEY  # answer with the key the client used
     image_mode: str | None = None  # None: the server's default mode
+    observe: bool = False  # ``POST /observe``: an executed env step's frames, no action wanted
 
 
 def _image(value: Any, field: str) -> np.ndarray:

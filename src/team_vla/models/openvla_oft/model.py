@@ -318,6 +318,22 @@ class OpenVLAOFT(ProcessorSlot, CompressorHost, nn.Module):
         key = self.resolve_unnorm_key(unnorm_key)
         return unnormalize_actions(normalized, self.norm_stats[key]["action"])
 
+    def observe_step(self, images: Sequence[np.ndarray]) -> None:
+        """Raw frames of an env step at which no query runs, to a method that keeps a per-step
+        buffer (``needs_step_frames``): the very frames a query would have seen (same pipeline,
+        recovered from the float32 pixel values as in :meth:`forward_tokens`)."""
+        if self._compressor.needs_step_frames:
+            self._compressor.observe_step_frames(self.step_frames(images))
+
+    def step_frames(self, images: Sequence[np.ndarray]) -> Tensor:
+        """(V, 3, H, W) float32 0-255 frames of one sample's raw env frames, as a query sees them."""
+        return self.pixel_frames(self.processor.encode_images([list(images)]))
+
+    def pixel_frames(self, pixel_values: Tensor) -> Tensor:
+        """(V, 3, H, W) frames of one sample's (1, 6 V, S, S) pixel values (exact recovery)."""
+        norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
+        return frames_from_pixel_values(pixel_values.to(self.device), norms)[0]
+
     # ------------------------------------------------------------------ high-level entry
     def predict_action(
         self,
