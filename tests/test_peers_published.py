@@ -278,46 +278,48 @@ def test_the_rollout_hands_step_frames_over_and_applies_the_replan() -> None:
 
 def test_the_server_takes_step_frames_from_observe_requests_and_answers_the_replan() -> None:
     import json
-
-    from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
+    from dataclasses import replace
 
     import json_numpy
 
     import team_vla
+    from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
+    from team_vla.serve.app import as_observation
     from team_vla.serve.engine import Batcher, Engine
-    from team_vla.serve.wire import parse_request
+    from team_vla.serve.prepare import Preparer
 
     rng = np.random.default_rng(5)
     obs = [{"full_image": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
             "wrist_image": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
             "state": np.zeros(8), "instruction": "open the drawer", "episode": "e"} for _ in range(3)]
-
-    def request(o: dict, **kw) -> object:
-        return parse_request(json.dumps({**json.loads(json_numpy.dumps(o)), **kw}).encode(), num_images=2, proprio_dim=8)
-
     tiny = OpenVLAOFT.random(OFTConfig.tiny(), seed=0)
+    prepare = Preparer(tiny, image_mode="raw")
+
+    def request(o: dict, **kw):
+        return prepare(json.dumps({**json.loads(json_numpy.dumps(o)), **kw}).encode())
+
     team_vla.compress(tiny, SpecPruneOptions())
     engine = Engine(tiny, "libero_spatial_no_noops")
     batcher = Batcher(engine, max_batch=1, max_wait_s=0.0)
     batcher.start()
     try:
-        first = batcher.submit(request(obs[0])).result(timeout=60)
+        first = batcher.submit(request(obs[0], reset=True)).result(timeout=60)
         served = engine.sessions.get("e", False)
         # the server ran the velocity switch on its answer, as a local policy does before executing it
         local = SpecPruneCompressor(served.options)
         assert first.execute == local.observe_actions(first.actions)
         n = first.execute or len(first.actions)
-        from dataclasses import replace
-
-        for o in obs[1:2] * (n - 1):
-            assert batcher.submit(replace(request(o), observe=True)).result(timeout=60) is None
+        for _ in range(n - 1):
+            assert batcher.submit(as_observation(request(obs[1]))).result(timeout=60) is None
         assert served._step_frames == n - 1
-        torch.testing.assert_close(served._buffer[-1], tiny.step_frames([obs[1]["full_image"], obs[1]["wrist_image"]]).to(torch.uint8))
+        step = tiny.step_frames([obs[1]["full_image"], obs[1]["wrist_image"]]).to(torch.uint8)
+        assert torch.equal(served._buffer[-1], step)  # the frames a query of that step would have seen
         batcher.submit(request(obs[2])).result(timeout=60)
         info = tiny.last_stats.info
         assert info["steps_since_query"] == n
         prev_t = max(2, _code_prev_t(info["moved"]))  # our clamp at 2 (the code's formula goes below)
-        expected_back = prev_t - 1 if 1 + n >= prev_t else 0
-        assert info["reference_steps_back"] == expected_back
+        assert info["reference_steps_back"] == (prev_t - 1 if 1 + n >= prev_t else 0)
+        with pytest.raises(Exception, match="episode"):
+            as_observation(replace(request(obs[1]), request=replace(request(obs[1]).request, episode=None)))
     finally:
         batcher.stop()

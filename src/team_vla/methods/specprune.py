@@ -84,14 +84,8 @@ from team_vla.methods.options import (
     coerce_tuple,
     fit_layer,
 )
-from team_vla.methods.temporal import (
-    FrameDiffCompressor,
-    check_single_sample,
-    frames_of,
-    patch_cosine,
-    static_patches,
-    tensor_bytes,
-)
+from team_vla.methods import temporal
+from team_vla.methods.temporal import FrameDiffCompressor, patch_cosine, static_patches
 
 COARSE, PRECISE = "coarse", "precise"
 
@@ -333,8 +327,8 @@ class SpecPruneCompressor(FrameDiffCompressor):
     # ------------------------------------------------------------------ per forward
     def begin(self, state: SequenceState) -> None:
         super().begin(state)
-        frames = frames_of(state, self.name)
-        check_single_sample(state, self.name)
+        frames = temporal.frames_of(state, self.name)
+        temporal.check_single_sample(state, self.name)
         o = self.options
         layout = state.layout
         self._frames_now = frames.to(torch.uint8)
@@ -421,7 +415,7 @@ class SpecPruneCompressor(FrameDiffCompressor):
     def end(self, state: SequenceState) -> None:
         self._prev_frames = self._frames_now
         held = self._prev_frames if self.options.reference == "query" else list(self._buffer)
-        self.stats.state_bytes = [tensor_bytes(held) + self._moved.nbytes]
+        self.stats.state_bytes = [temporal.tensor_bytes(held) + self._moved.nbytes]
 
 
 def _patch_positions(state: SequenceState, views: int, patches: int) -> Tensor:
