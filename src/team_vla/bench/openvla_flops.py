@@ -11,6 +11,7 @@ at the 7B shape on the meta device (``tests/test_openvla_flops.py``).
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Sequence
 
 import torch
@@ -75,6 +76,14 @@ def openvla_analytic_flops(
     )
 
 
+@functools.lru_cache(maxsize=1)
+def _seven_b() -> nn.Module:
+    """OpenVLA-7B on the meta device, built once per process (timm's meta build takes seconds)."""
+    from team_vla.models.openvla import OpenVLAConfig
+
+    return openvla_meta_model(OpenVLAConfig.full_size())
+
+
 def at_depth(values: Sequence[float], depth: int) -> list[int]:
     """A per-layer series of another depth, each of ``depth`` layers taking the traced layer
     at the same relative depth (a 2-layer run priced at 32: layers 0-15 like layer 0)."""
@@ -88,9 +97,7 @@ def openvla_flops_percent_7b(layer_lengths: dict[str, Any], kept_stage1: float) 
     attended to, ``kv``). The full prefill is the run's non-visual tokens plus its visual
     input; a shallower run's layers are spread over the 32 (:func:`at_depth`). The
     methods' own small matmuls are not included."""
-    from team_vla.models.openvla import OpenVLAConfig
-
-    model = openvla_meta_model(OpenVLAConfig.full_size())
+    model = _seven_b()
     depth = model.config.text.num_hidden_layers
     seq = list(layer_lengths["seq"])
     kv = list(layer_lengths.get("kv") or seq)
