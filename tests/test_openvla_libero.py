@@ -1,5 +1,6 @@
 """Real capped LIBERO episodes through ``team-vla eval`` with the random tiny original OpenVLA
-(``--random-model openvla-tiny``): TEAM and one peer (FastV), one action per query."""
+(``--random-model openvla-tiny``): TEAM and two peers (FastV; SpecPrune, which also gets every
+executed step's agent-view frame), one action per query."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from store_rows import episode_rows
 
 pytestmark = pytest.mark.libero
 
-CASES = {"team": [], "fastv": ["--option", "keep=100", "--option", "query=last"]}
+CASES = {"team": [], "fastv": ["--option", "keep=100", "--option", "query=last"], "specprune": []}
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +40,10 @@ def test_openvla_cli_runs_a_real_capped_episode(episodes, method: str) -> None:
     if method == "team":  # OpenVLA.team_preset: M of one view, read-out guides, the middle of 2 layers
         assert (config["merge_budget"], config["merge_guides"], config["merge_layer"]) == (25, "readout", 1)
         assert row["kept_stage2_mean"] == 25
-    else:
+    elif method == "fastv":
         assert row["kept_stage2_mean"] == 100
+    else:
+        assert 0 < row["kept_stage2_mean"] <= 256
     assert row["latency_mean_ms"] > 0
     # the report prices the query at OpenVLA-7B's shape (prefill + 6 decode steps + 7 LM-head rows)
     from team_vla.eval.report import open_results, summarize

@@ -169,6 +169,9 @@ class OpenVLAPolicy(OFTPolicy):
     only (no wrist image, no proprio), one action per query, executed at once; the gripper
     post-processing (2x - 1, sign, negation), the wait steps and the step caps are OFT's."""
 
+    def observe_frame(self, inputs: PolicyInput) -> None:
+        self.model.observe_step([inputs.agent_frame])  # the agent view is all the model sees
+
     def predict(self, inputs: PolicyInput, instruction: str) -> np.ndarray:
         action = self.model.predict_action(inputs.agent_frame, instruction, unnorm_key=self.unnorm_key)
         return np.asarray(action, dtype=np.float64).reshape(1, -1)

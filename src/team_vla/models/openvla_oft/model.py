@@ -68,10 +68,13 @@ class LanguageModel(nn.Module):
 
 class ProcessorSlot:
     """The processor a Prismatic model (OFT, OpenVLA) carries: a synthetic one for random
-    weights, the folder's tokenizer for a checkpoint, and a clear error when there is none."""
+    weights, the folder's tokenizer for a checkpoint, and a clear error when there is none;
+    and the frames of env steps without a query, through it, for a method that keeps them."""
 
     config: OFTConfig
     vision_backbone: FusedVisionBackbone
+    _compressor: Compressor
+    device: torch.device
     _processor: Any = None
     _processor_error: str | None = "no processor attached"
 
@@ -84,6 +87,22 @@ class ProcessorSlot:
     @processor.setter
     def processor(self, value: Any) -> None:
         self._processor, self._processor_error = value, None if value is not None else "processor set to None"
+
+    def observe_step(self, images: Sequence[np.ndarray]) -> None:
+        """Raw frames of an env step at which no query runs, to a method that keeps a per-step
+        buffer (``needs_step_frames``): the very frames a query would have seen (same pipeline,
+        recovered from the float32 pixel values as in :meth:`forward_tokens`)."""
+        if self._compressor.needs_step_frames:
+            self._compressor.observe_step_frames(self.step_frames(images))
+
+    def step_frames(self, images: Sequence[np.ndarray]) -> Tensor:
+        """(V, 3, H, W) float32 0-255 frames of one sample's raw env frames, as a query sees them."""
+        return self.pixel_frames(self.processor.encode_images([list(images)]))
+
+    def pixel_frames(self, pixel_values: Tensor) -> Tensor:
+        """(V, 3, H, W) frames of one sample's (1, 6 V, S, S) pixel values (exact recovery)."""
+        norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
+        return frames_from_pixel_values(pixel_values.to(self.device), norms)[0]
 
     def _attach_synthetic_processor(self) -> None:
         try:
@@ -317,22 +336,6 @@ class OpenVLAOFT(ProcessorSlot, CompressorHost, nn.Module):
         """Normalised actions (..., action_dim) -> dataset units, float64 (gripper unchanged)."""
         key = self.resolve_unnorm_key(unnorm_key)
         return unnormalize_actions(normalized, self.norm_stats[key]["action"])
-
-    def observe_step(self, images: Sequence[np.ndarray]) -> None:
-        """Raw frames of an env step at which no query runs, to a method that keeps a per-step
-        buffer (``needs_step_frames``): the very frames a query would have seen (same pipeline,
-        recovered from the float32 pixel values as in :meth:`forward_tokens`)."""
-        if self._compressor.needs_step_frames:
-            self._compressor.observe_step_frames(self.step_frames(images))
-
-    def step_frames(self, images: Sequence[np.ndarray]) -> Tensor:
-        """(V, 3, H, W) float32 0-255 frames of one sample's raw env frames, as a query sees them."""
-        return self.pixel_frames(self.processor.encode_images([list(images)]))
-
-    def pixel_frames(self, pixel_values: Tensor) -> Tensor:
-        """(V, 3, H, W) frames of one sample's (1, 6 V, S, S) pixel values (exact recovery)."""
-        norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
-        return frames_from_pixel_values(pixel_values.to(self.device), norms)[0]
 
     # ------------------------------------------------------------------ high-level entry
     def predict_action(
