@@ -126,9 +126,12 @@ def test_cli_runs_a_real_pi0_episode_with_team(tmp_path: Path) -> None:
                             capture_output=True, text=True, timeout=120)
     assert report.returncode == 0 and "pi0-tiny" in report.stdout
     assert "delta_actions=False" in report.stdout  # the convention override is part of the run key
+    (run,) = json.loads(report.stdout)["runs"]
+    assert 0 < run["flops_percent_7b"] < 100  # priced at the real pi0 shape from the measured lengths
     text = subprocess.run(_cli("report", "--db", str(db)), cwd=tmp_path, env=_env(), capture_output=True, text=True,
                           timeout=120)
     assert "[pi0;openpi;delta_actions=False" in text.stdout
+    assert f"FLOPs at the real pi0 shape for these kept tokens: {run['flops_percent_7b']:.1f} %" in text.stdout
 
 
 def test_cli_rejects_bad_pi0_arguments(tmp_path: Path) -> None:
