@@ -52,13 +52,13 @@ Hooks that a method needs, and what the model promises in return:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
-from typing import Any
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Callable, Sequence, Union
 
 import torch
 from torch import Tensor
 
-from team_vla.compress.layout import Role, TokenLayout, gather_tokens
+from team_vla.compress.layout import HostCounts, Role, TokenLayout, gather_tokens
 
 
 @dataclass
@@ -100,18 +100,25 @@ class SequenceState:
     def valid(self) -> Tensor:
         return self.layout.valid
 
-    def select(self, keep: Tensor) -> "SequenceState":
-        """Keep the positions where ``keep`` (B, S) is True; rows are packed and padded."""
-        index, valid = self.layout.pack_index(keep)
-        if index.shape[1] == self.hidden.shape[1] and bool(valid.all()) and bool(
-            (index == torch.arange(index.shape[1], device=index.device)).all()
-        ):
-            return self  # nothing removed: keep the very same tensors (bit-identical path)
-        return self.take(index, valid)
+    def select(self, keep: Tensor, host: HostCounts | None = None) -> "SequenceState":
+        """Keep the positions where ``keep`` (B, S) is True; rows are packed and padded.
 
-    def take(self, index: Tensor, valid: Tensor) -> "SequenceState":
+        ``host``: the per-row role counts of the kept positions when the caller knows them
+        (no device read); otherwise they are read once here (which also fixes the new width).
+        """
+        layout = self.layout
+        if host is None:
+            host = HostCounts.of(layout.roles, layout.readout, keep & layout.valid)
+        if host == layout.known_host():
+            return self  # nothing removed: keep the very same tensors (bit-identical path)
+        index, valid = layout.pack_index(keep, host.lengths())
+        return self.take(index, valid, host)
+
+    def take(self, index: Tensor, valid: Tensor, host: HostCounts | None = None) -> "SequenceState":
         """The sequence ``old[:, index]`` (B, S') with ``~valid`` slots as padding: any order
-        (ToMe's code order puts the unmerged tokens before the merged ones)."""
+        (ToMe's code order puts the unmerged tokens before the merged ones). ``host``: the
+        kept positions' role counts when the caller knows them."""
+        layout = self.layout
         hidden = gather_tokens(self.hidden, index)
         hidden = torch.where(valid.unsqueeze(-1), hidden, torch.zeros_like(hidden))
         position_ids = torch.where(valid, gather_tokens(self.position_ids, index), 0)
@@ -119,13 +126,25 @@ class SequenceState:
         if bias is not None:
             bias = torch.where(valid, gather_tokens(bias, index), torch.zeros((), dtype=bias.dtype, device=bias.device))
         return replace(
-            self, hidden=hidden, position_ids=position_ids, layout=self.layout.gather(index, valid), attention_bias=bias
+            self, hidden=hidden, position_ids=position_ids, layout=layout.gather(index, valid, host), attention_bias=bias
         )
+
+
+#: a value recorded during the forward and converted when first read: a device tensor
+#: (``.tolist()``) or a function of device tensors (called then)
+Deferred = Union[Tensor, Callable[[], Any]]
 
 
 @dataclass
 class CompressionStats:
-    """Accounting of the last forward pass (per sample where it varies)."""
+    """Accounting of the last forward pass (per sample where it varies).
+
+    Nothing here reads the device during the forward: the loop and the methods record device
+    tensors (:meth:`defer`, :meth:`append_layer`) and the first read of any field converts
+    every pending value at once, in one transfer (``model.last_stats``, the eval store and
+    the server read them after the actions). The fields read as the same plain lists as
+    they always did.
+    """
 
     visual_in: list[int] = field(default_factory=list)
     visual_after_stage1: list[list[int]] = field(default_factory=list)  # [sample][view]
@@ -149,6 +168,54 @@ class CompressionStats:
     #: method-specific per-forward facts, JSON-friendly (e.g. a temporal method's mode)
     info: dict[str, Any] = field(default_factory=dict)
 
+    def __getattribute__(self, name: str) -> Any:
+        if name in _LAZY_FIELDS:
+            pending = object.__getattribute__(self, "__dict__").get("_pending")
+            if pending and (name == "as_dict" or any(n == name for n, _, _ in pending)):
+                object.__getattribute__(self, "resolve")()
+        return object.__getattribute__(self, name)
+
+    def defer(self, name: str, value: Deferred) -> None:
+        """Set field ``name`` to ``value`` (a device tensor, or a function of some) at its first read."""
+        self._pending_list().append((name, None, value))
+        object.__setattr__(self, name, None)
+
+    def append_layer(self, name: str, value: Sequence[int] | Tensor) -> None:
+        """Append one layer's per-sample entry to the per-layer series ``name`` (host ints, or a
+        (B,) device tensor converted at the first read)."""
+        series = object.__getattribute__(self, name)
+        if isinstance(value, Tensor):
+            self._pending_list().append((name, len(series), value))
+            series.append(None)
+        else:
+            series.append(list(value))
+
+    def _pending_list(self) -> list[tuple[str, int | None, Deferred]]:
+        d = object.__getattribute__(self, "__dict__")
+        return d.setdefault("_pending", [])
+
+    def resolve(self) -> None:
+        """Convert every pending value: the tensors in one device-to-host transfer."""
+        pending = self._pending_list()
+        if not pending:
+            return
+        object.__getattribute__(self, "__dict__")["_pending"] = []
+        tensors = [v for _, _, v in pending if isinstance(v, Tensor)]
+        flat = torch.cat([t.reshape(-1).to(torch.long) for t in tensors]).tolist() if tensors else []
+        at = 0
+        for name, slot, value in pending:
+            if isinstance(value, Tensor):
+                n = value.numel()
+                chunk = flat[at : at + n]
+                at += n
+                host: Any = _unflatten(chunk, tuple(value.shape))
+            else:
+                host = value()
+            if slot is None:
+                object.__setattr__(self, name, host)
+            else:
+                object.__getattribute__(self, name)[slot] = host
+
     def as_dict(self) -> dict[str, Any]:
         return {
             "visual_in": self.visual_in,
@@ -163,6 +230,20 @@ class CompressionStats:
             "info": dict(self.info),
             "timings_ms": dict(self.timings_ms),
         }
+
+
+def _unflatten(flat: list[int], shape: tuple[int, ...]) -> Any:
+    if not shape:
+        return flat[0]
+    if len(shape) == 1:
+        return flat
+    step = len(flat) // shape[0] if shape[0] else 0
+    return [_unflatten(flat[i * step : (i + 1) * step], shape[1:]) for i in range(shape[0])]
+
+
+#: reading one of these (or ``as_dict``, or comparing) converts what is pending, all at once;
+#: a field with nothing pending reads without a transfer (methods append to some mid-forward)
+_LAZY_FIELDS = frozenset(f.name for f in fields(CompressionStats)) | {"as_dict"}
 
 
 class Compressor:
@@ -206,7 +287,10 @@ class Compressor:
     def begin(self, state: SequenceState) -> None:
         """Start accounting a new forward pass."""
         self.stats = CompressionStats()
-        self.stats.visual_in = state.layout.count(Role.VISUAL).tolist()
+        if state.layout.host is not None:
+            self.stats.visual_in = list(state.layout.host.count(Role.VISUAL))
+        else:
+            self.stats.defer("visual_in", state.layout.count(Role.VISUAL))
 
     # -- hooks -------------------------------------------------------------------------
     def before_backbone(self, state: SequenceState) -> SequenceState:

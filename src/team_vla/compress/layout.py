@@ -8,12 +8,19 @@ read-out still finds its positions whatever was removed.
 Batches are *padded*: each sample keeps its own tokens, packed to the left in their original
 order, and the row is padded on the right up to the longest sample (role ``PAD``). The
 backbone masks padded keys; padded queries compute garbage that nobody reads.
+
+The layout also carries, where it is known without reading the device, how many positions
+of each role every row holds (:class:`HostCounts`): known when the layout is built from
+segments, and after a gather whose counts were read once (the one read a shortening hook
+pays, which also fixes the new width) or predicted on the host (TEAM's stage 2 keeps
+exactly ``min(budget, visual)`` visual tokens per row). With them "is there padding", the
+widths of packed index sets and the per-layer lengths need no device round trip.
 """
 
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import torch
@@ -43,6 +50,49 @@ class Segment:
     readout: bool = False
 
 
+#: columns of :class:`HostCounts`: one per :class:`Role` (by value), then the read-out count
+_READOUT_COLUMN = len(Role)
+
+
+@dataclass(frozen=True)
+class HostCounts:
+    """Per row, how many positions hold each :class:`Role` (and how many are read out), as
+    host integers: what the loop and the methods ask instead of reading the device."""
+
+    rows: tuple[tuple[int, ...], ...]  # [sample][role value..., readout]
+
+    def count(self, *roles: Role) -> tuple[int, ...]:
+        """Per row, the positions with any of ``roles``."""
+        return tuple(sum(row[int(r)] for r in roles) for row in self.rows)
+
+    def lengths(self) -> tuple[int, ...]:
+        """Per row, the real (non-PAD) positions."""
+        return tuple(sum(row[: _READOUT_COLUMN]) - row[int(Role.PAD)] for row in self.rows)
+
+    def readout(self) -> tuple[int, ...]:
+        return tuple(row[_READOUT_COLUMN] for row in self.rows)
+
+    def with_counts(self, role: Role, per_row: Sequence[int]) -> "HostCounts":
+        """The counts after each row's ``role`` count became ``per_row[b]`` (the rest unchanged)."""
+        rows = []
+        for row, n in zip(self.rows, per_row):
+            new = list(row)
+            new[int(role)] = int(n)
+            rows.append(tuple(new))
+        return HostCounts(tuple(rows))
+
+    @staticmethod
+    def of(roles: Tensor, readout: Tensor, keep: Tensor | None = None) -> "HostCounts":
+        """Count (B, S) ``roles``/``readout`` where ``keep`` (all positions if None): ONE device read."""
+        onehot = torch.nn.functional.one_hot(roles, len(Role))
+        flags = torch.cat([onehot, readout.unsqueeze(-1).to(onehot.dtype)], dim=-1)
+        if keep is not None:
+            flags = flags * keep.unsqueeze(-1).to(flags.dtype)
+        counts = flags.sum(dim=1)
+        counts[:, int(Role.PAD)] = 0  # PAD is what a gather fills in, not what it keeps
+        return HostCounts(tuple(tuple(r) for r in counts.tolist()))
+
+
 @dataclass(frozen=True)
 class TokenLayout:
     """Per-position roles of a (B, S) sequence.
@@ -56,6 +106,8 @@ class TokenLayout:
             in order.
         num_views: views in the uncompressed input.
         grid: patches per side of each view's square grid.
+        host: per-row role counts when known on the host (see the module docstring), else
+            None: the queries that need them then read the device.
     """
 
     roles: Tensor
@@ -64,6 +116,7 @@ class TokenLayout:
     readout: Tensor
     num_views: int
     grid: int
+    host: HostCounts | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         shape = self.roles.shape
@@ -90,8 +143,10 @@ class TokenLayout:
         patches = torch.full((batch, width), -1, dtype=torch.long)
         readout = torch.zeros((batch, width), dtype=torch.bool)
         num_views = 0
+        counts = []
         for b, row in enumerate(rows):
             at = 0
+            row_counts = [0] * (_READOUT_COLUMN + 1)
             for seg in row:
                 if seg.length < 0:
                     raise ValueError(f"segment length must be >= 0, got {seg.length}")
@@ -107,8 +162,15 @@ class TokenLayout:
                     num_views = max(num_views, seg.view + 1)
                 if seg.readout:
                     readout[b, at:end] = True
+                    row_counts[_READOUT_COLUMN] += seg.length
+                if seg.role != Role.PAD:
+                    row_counts[int(seg.role)] += seg.length
                 at = end
-        return cls(roles.to(device), views.to(device), patches.to(device), readout.to(device), num_views, grid)
+            counts.append(tuple(row_counts))
+        return cls(
+            roles.to(device), views.to(device), patches.to(device), readout.to(device), num_views, grid,
+            HostCounts(tuple(counts)),
+        )
 
     # ------------------------------------------------------------------ queries
     @property
@@ -139,6 +201,22 @@ class TokenLayout:
         """(B,) number of real tokens per sample."""
         return self.valid.sum(dim=1)
 
+    def pack_roles(self, *roles: Role) -> tuple[Tensor, Tensor]:
+        """:func:`pack_positions` of the positions with any of ``roles``: ``(index, valid)``,
+        its width from the host counts when carried (no device read)."""
+        return pack_positions(self.mask(*roles), self.host.count(*roles) if self.host is not None else None)
+
+    def known_host(self) -> HostCounts:
+        """The per-row role counts: the carried ones, or counted now (one device read)."""
+        return self.host if self.host is not None else HostCounts.of(self.roles, self.readout)
+
+    @property
+    def padded(self) -> bool:
+        """True if some position is padding: from the host counts when carried (no device read)."""
+        if self.host is not None:
+            return any(n < self.seq_len for n in self.host.lengths())
+        return not bool(self.valid.all())
+
     def count(self, *roles: Role) -> Tensor:
         """(B,) number of positions with any of ``roles`` per sample."""
         return self.mask(*roles).sum(dim=1)
@@ -154,21 +232,23 @@ class TokenLayout:
         return self.readout.sum(dim=1)
 
     # ------------------------------------------------------------------ transformation
-    def pack_index(self, keep: Tensor) -> tuple[Tensor, Tensor]:
+    def pack_index(self, keep: Tensor, counts: Sequence[int] | None = None) -> tuple[Tensor, Tensor]:
         """Index that packs the kept positions of each row to the left, order preserved.
 
         Returns ``(index, valid)``: ``index`` (B, S') long into the old sequence (padded slots
-        point at position 0), ``valid`` (B, S') bool. S' is the largest kept count.
+        point at position 0), ``valid`` (B, S') bool. S' is the largest kept count
+        (``max(counts)`` when the per-row kept counts are given: no device read).
         """
         if keep.shape != self.roles.shape or keep.dtype != torch.bool:
             raise ValueError(
                 f"keep must be a bool tensor of shape {tuple(self.roles.shape)}, "
                 f"got {keep.dtype} {tuple(keep.shape)}"
             )
-        return pack_positions(keep & self.valid)
+        return pack_positions(keep & self.valid, counts)
 
-    def gather(self, index: Tensor, valid: Tensor) -> "TokenLayout":
-        """The layout of the sequence ``old[:, index]`` with ``~valid`` slots as padding."""
+    def gather(self, index: Tensor, valid: Tensor, host: HostCounts | None = None) -> "TokenLayout":
+        """The layout of the sequence ``old[:, index]`` with ``~valid`` slots as padding
+        (``host``: its role counts, when the caller knows them)."""
 
         def take(t: Tensor, fill: int | bool) -> Tensor:
             out = torch.gather(t, 1, index)
@@ -180,6 +260,7 @@ class TokenLayout:
             views=take(self.views, -1),
             patches=take(self.patches, -1),
             readout=take(self.readout, False),
+            host=host,
         )
 
     def to(self, device: torch.device | str) -> "TokenLayout":
@@ -192,14 +273,19 @@ class TokenLayout:
         )
 
 
-def pack_positions(mask: Tensor) -> tuple[Tensor, Tensor]:
+def pack_positions(mask: Tensor, host_counts: Sequence[int] | None = None) -> tuple[Tensor, Tensor]:
     """Positions of the True entries of each row of a (B, S) bool mask, packed to the left.
 
     Returns ``(index, valid)``, both (B, W) with W the largest row count: ``index`` holds the
     positions in order (padded slots point at 0), ``valid`` marks the real slots.
+    ``host_counts``: the per-row True counts when the caller knows them (the width then
+    costs no device read; they must be right).
     """
     counts = mask.sum(dim=1)
-    width = int(counts.max().item()) if counts.numel() else 0
+    if host_counts is not None:
+        width = max(host_counts, default=0)
+    else:
+        width = int(counts.max().item()) if counts.numel() else 0
     # A stable sort puts the True positions first, each in its original order.
     order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :width]
     valid = torch.arange(width, device=mask.device).unsqueeze(0) < counts.unsqueeze(1)
@@ -214,3 +300,15 @@ def gather_tokens(x: Tensor, index: Tensor) -> Tensor:
     """
     rows = torch.arange(x.shape[0], device=x.device).unsqueeze(1)
     return x[rows, index]
+
+
+def scatter_where(x: Tensor, index: Tensor, values: Tensor, where: Tensor) -> Tensor:
+    """A copy of the (B, S, ...) ``x`` with ``x[b, index[b, j]] = values[b, j]`` where
+    ``where[b, j]``; other slots write nothing. Unlike boolean-mask indexing it reads
+    nothing back from the device: skipped slots go to one extra trash position."""
+    b, s = x.shape[:2]
+    trash = torch.full_like(index, s)
+    grown = torch.cat([x, x.new_zeros((b, 1, *x.shape[2:]))], dim=1)
+    rows = torch.arange(b, device=x.device).unsqueeze(1).expand_as(index)
+    grown[rows, torch.where(where, index, trash)] = values
+    return grown[:, :s]

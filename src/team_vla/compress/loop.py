@@ -13,11 +13,12 @@ same hook order.
 from __future__ import annotations
 
 import contextlib
-from typing import Any, Callable, Generic, TypeVar
+from typing import Any, Callable, Generic, Sequence, TypeVar
 
 from torch import Tensor
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
+from team_vla.compress.layout import TokenLayout
 
 #: (layer index, state after ``before_layer``, whether the method wants this layer's
 #: attention probabilities) -> (state after the layer, the (B, H, S, S_k) probabilities or
@@ -65,17 +66,21 @@ def run_layers(
     return state
 
 
-def before_mlp(compressor: Compressor, layer: int, state: SequenceState, seq_len: list[int]) -> SequenceState:
+def layer_lengths(layout: TokenLayout) -> Sequence[int] | Tensor:
+    """Per-sample real lengths for a per-layer series: the layout's host counts when it
+    carries them, else its (B,) device lengths (converted when the stats are read)."""
+    return layout.host.lengths() if layout.host is not None else layout.lengths()
+
+
+def before_mlp(
+    compressor: Compressor, layer: int, state: SequenceState, seq_len: Sequence[int] | Tensor
+) -> SequenceState:
     """The tokens ``layer``'s MLP runs on: ``compressor.before_mlp`` at its ``mlp_layers``, the
     state as it is elsewhere; records ``mlp_len_per_layer`` (``seq_len``, the layer's input
-    lengths, when nothing changed: no second device sync)."""
-    if layer in compressor.mlp_layers:
-        out = compressor.before_mlp(layer, state)
-        lengths = out.layout.lengths().tolist() if out is not state else list(seq_len)
-        compressor.stats.mlp_len_per_layer.append(lengths)
-        return out
-    compressor.stats.mlp_len_per_layer.append(list(seq_len))
-    return state
+    lengths, when nothing changed). Reads nothing from the device."""
+    out = compressor.before_mlp(layer, state) if layer in compressor.mlp_layers else state
+    compressor.stats.append_layer("mlp_len_per_layer", layer_lengths(out.layout) if out is not state else seq_len)
+    return out
 
 
 class WhenReplaced(Generic[T]):

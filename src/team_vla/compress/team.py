@@ -3,6 +3,12 @@
 Both stages read token roles from the layout (visual tokens of each view, instruction,
 action placeholders) and are batched over samples: each sample keeps its own tokens, and
 rows are packed and right-padded by :meth:`SequenceState.select`.
+
+Host reads: ONE per forward, stage 1's kept counts (which fix the new sequence width).
+Every other size comes from the layout's host counts: stage 2 keeps exactly
+``min(merge_budget, visual)`` visual tokens per row, known without looking; the stats are
+recorded as device tensors. Inputs are validated on the host (every row needs text tokens);
+the finiteness checks of the ops are left to the model's check of its actions.
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ import torch
 from torch import Tensor
 
 from team_vla.compress.base import Compressor, SequenceState, Timer
-from team_vla.compress.layout import Role, TokenLayout, gather_tokens, pack_positions
+from team_vla.compress.layout import Role, TokenLayout, gather_tokens, pack_positions, scatter_where
 from team_vla.config import TeamConfig
 from team_vla.ops import context_indices, expand_mask, find_anchors, rank_by_guidance, soft_bipartite_merge
 
@@ -76,17 +82,25 @@ class TeamCompressor(Compressor):
         return (Role.INSTRUCTION,)
 
     # ------------------------------------------------------------------ stage 1
-    def visual_keep_mask(self, image_emb: Tensor, text_emb: Tensor, text_mask: Tensor, grid: int) -> Tensor:
+    def visual_keep_mask(
+        self, image_emb: Tensor, text_emb: Tensor, text_mask: Tensor, grid: int, validate: bool = True
+    ) -> Tensor:
         """(B, V*P) bool: anchors, their expansion and the context set (team-spec 1-9)."""
-        return self.stage1_masks(image_emb, text_emb, text_mask, grid).kept
+        return self.stage1_masks(image_emb, text_emb, text_mask, grid, validate).kept
 
-    def stage1_masks(self, image_emb: Tensor, text_emb: Tensor, text_mask: Tensor, grid: int) -> Stage1Masks:
-        """Stage 1's masks on the way to the kept set (what ``team_vla.compress.team_trace`` shows)."""
+    def stage1_masks(
+        self, image_emb: Tensor, text_emb: Tensor, text_mask: Tensor, grid: int, validate: bool = True
+    ) -> Stage1Masks:
+        """Stage 1's masks on the way to the kept set (what ``team_vla.compress.team_trace`` shows).
+
+        ``validate=False``: the caller checked on the host that every row has a text token;
+        the anchors' device-side checks are skipped (no device read)."""
         cfg = self.config
         b, v, p, _ = image_emb.shape
         anchors = expanded = None
         if cfg.use_anchors:
-            anchors = find_anchors(image_emb, text_emb, text_mask, scope=cfg.anchor_scope).reshape(b, v, grid, grid)
+            anchors = find_anchors(image_emb, text_emb, text_mask, scope=cfg.anchor_scope, validate=validate)
+            anchors = anchors.reshape(b, v, grid, grid)
             grid_mask = anchors
             if cfg.use_expansion:
                 grid_mask = expanded = expand_mask(grid_mask, cfg.kernel_size, cfg.tau, self.generator)
@@ -95,15 +109,15 @@ class TeamCompressor(Compressor):
             keep = torch.zeros(b, v * p, dtype=torch.bool, device=image_emb.device)
         ctx = context_indices(v * p, cfg.context_ratio, device=image_emb.device)
         keep[:, ctx] = True
-        empty = ~keep.any(dim=1)
-        if bool(empty.any()):
+        # Anchors mark >= 1 patch per row (every row has a text token), so a row can only be
+        # empty without anchors and without context: then every row is, known on the host.
+        if not cfg.use_anchors and ctx.numel() == 0:
             warnings.warn(
                 "TEAM kept no visual token (context_ratio=0 without anchors); keeping the first patch of each view",
                 RuntimeWarning,
                 stacklevel=3,
             )
-            firsts = torch.arange(v, device=keep.device) * p
-            keep[empty.nonzero(as_tuple=True)[0].unsqueeze(1), firsts.unsqueeze(0)] = True
+            keep[:, torch.arange(v, device=keep.device) * p] = True
         return Stage1Masks(anchors=anchors, expanded=expanded, context=ctx, kept=keep)
 
     def before_backbone(self, state: SequenceState) -> SequenceState:
@@ -112,39 +126,43 @@ class TeamCompressor(Compressor):
             v, grid = layout.num_views, layout.grid
             p = grid * grid
             visual = layout.visual
-            counts = visual.sum(dim=1)
-            if not bool((counts == v * p).all()):
-                raise ValueError(
-                    f"TEAM stage 1 needs all {v} x {p} visual tokens before layer 0, got {counts.tolist()}"
-                )
-            vis_pos, _ = pack_positions(visual)  # (B, V*P): visual positions in sequence order
+            host = layout.known_host()
+            counts = host.count(Role.VISUAL)
+            if any(c != v * p for c in counts):
+                raise ValueError(f"TEAM stage 1 needs all {v} x {p} visual tokens before layer 0, got {list(counts)}")
+            vis_pos, _ = layout.pack_roles(Role.VISUAL)  # (B, V*P): visual positions in sequence order
             # Order by (view, patch) so the reshape to (B, V, P) is right whatever the layout.
             flat_id = gather_tokens(layout.views, vis_pos) * p + gather_tokens(layout.patches, vis_pos)
             vis_pos = torch.gather(vis_pos, 1, flat_id.argsort(dim=1))
             b, _, d = state.hidden.shape
             image_emb = gather_tokens(state.hidden, vis_pos).reshape(b, v, p, d)
-            text_pos, text_mask = pack_positions(layout.mask(*self._text_roles()))
-            if text_pos.shape[1] == 0 and self.config.use_anchors:
+            text_counts = host.count(*self._text_roles())
+            text_pos, text_mask = layout.pack_roles(*self._text_roles())
+            if self.config.use_anchors and min(text_counts) == 0:
+                empty = [b for b, n in enumerate(text_counts) if n == 0]
                 raise ValueError(
                     f"TEAM anchors need text tokens with role(s) {[r.name for r in self._text_roles()]}; "
-                    "the layout has none (empty instruction?)"
+                    f"sample(s) {empty} have none (empty instruction?)"
                 )
             text_emb = gather_tokens(state.hidden, text_pos)
-            keep_visual = self.visual_keep_mask(image_emb, text_emb, text_mask, grid)
+            keep_visual = self.visual_keep_mask(image_emb, text_emb, text_mask, grid, validate=False)
             keep = ~visual
             keep.scatter_(1, vis_pos, keep_visual)
             keep &= layout.valid
             self._record_kept(layout, keep)
-            out = state.select(keep)
-        self.stats.visual_after_stage1 = out.layout.visual_per_view().tolist()
+            out = state.select(keep)  # the one host read: the kept counts (the new width)
+        self.stats.defer("visual_after_stage1", out.layout.visual_per_view())
         return out
 
     def _record_kept(self, layout: TokenLayout, keep: Tensor) -> None:
-        kept = keep & layout.visual
-        self.stats.kept_patches = [
-            [layout.patches[b][kept[b] & (layout.views[b] == view)].tolist() for view in range(layout.num_views)]
-            for b in range(layout.batch_size)
-        ]
+        """``stats.kept_patches`` [sample][view] -> patch ids, listed when first read."""
+        kept, patches, views, num_views = keep & layout.visual, layout.patches, layout.views, layout.num_views
+
+        def lists() -> list[list[list[int]]]:
+            k, pa, vi = kept.cpu(), patches.cpu(), views.cpu()
+            return [[pa[b][k[b] & (vi[b] == view)].tolist() for view in range(num_views)] for b in range(k.shape[0])]
+
+        self.stats.defer("kept_patches", lists)
 
     # ------------------------------------------------------------------ stage 2
     def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
@@ -153,21 +171,36 @@ class TeamCompressor(Compressor):
             return state
         with Timer(self.stats, "stage2", state.hidden.device):
             out = self._merge(state, cfg.merge_budget)
-        self.stats.visual_after_stage2 = out.layout.count(Role.VISUAL).tolist()
+        if out.layout.host is not None:
+            self.stats.visual_after_stage2 = list(out.layout.host.count(Role.VISUAL))
+        else:
+            self.stats.defer("visual_after_stage2", out.layout.count(Role.VISUAL))
         return out
 
     def _merge(self, state: SequenceState, budget: int) -> SequenceState:
         layout = state.layout
         visual = layout.visual
-        counts = visual.sum(dim=1)
-        if not bool((counts > budget).any()):
+        host = layout.known_host()
+        counts = host.count(Role.VISUAL)
+        if not any(c > budget for c in counts):
             return state  # nothing to merge anywhere: the identity
         hidden = state.hidden
-        vis_pos, vis_valid = pack_positions(visual)  # (B, Nv)
+        vis_pos, vis_valid = layout.pack_roles(Role.VISUAL)  # (B, Nv)
         vis = gather_tokens(hidden, vis_pos)
-        extra = layout.mask(Role.ACTION) if self.config.merge_guides == "actions" else layout.readout
-        guide_pos, guide_valid = pack_positions(layout.mask(*self._text_roles()) | extra)
-        scores = rank_by_guidance(vis, gather_tokens(hidden, guide_pos), guide_valid)
+        if self.config.merge_guides == "actions":  # roles only: the width from the host counts
+            guide_roles = (*self._text_roles(), Role.ACTION)
+            guide_counts = host.count(*guide_roles)
+            guide_pos, guide_valid = layout.pack_roles(*guide_roles)
+        else:  # the read-out positions overlap the text roles: one device read for the width
+            guides = layout.mask(*self._text_roles()) | layout.readout
+            guide_counts = tuple(guides.sum(dim=1).tolist())
+            guide_pos, guide_valid = pack_positions(guides, guide_counts)
+        if min(guide_counts) == 0:
+            raise ValueError(
+                f"TEAM stage 2 ranks visual tokens by their guides (merge_guides={self.config.merge_guides!r}); "
+                "some sample has none"
+            )
+        scores = rank_by_guidance(vis, gather_tokens(hidden, guide_pos), guide_valid, validate=False)
         scores = scores.masked_fill(~vis_valid, float("-inf"))
         order = torch.argsort(scores, dim=1, descending=True, stable=True)  # ties: lowest index first
         rank = torch.empty_like(order).scatter_(1, order, torch.arange(order.shape[1], device=order.device).expand_as(order))
@@ -179,15 +212,11 @@ class TeamCompressor(Compressor):
         src_seq = torch.gather(vis_pos, 1, src_slots)  # sequence positions of the sources
         if self.config.merge_mode == "merge":
             merged = soft_bipartite_merge(
-                gather_tokens(vis, src_slots), gather_tokens(vis, tgt_slots), tgt_valid
+                gather_tokens(vis, src_slots), gather_tokens(vis, tgt_slots), tgt_valid, validate=False
             )
-            src_valid = torch.gather(vis_valid, 1, src_slots)
-            hidden = hidden.clone()
-            rows = torch.arange(hidden.shape[0], device=hidden.device).unsqueeze(1).expand_as(src_seq)
-            hidden[rows[src_valid], src_seq[src_valid]] = merged[src_valid]
-        keep = ~visual & layout.valid
-        # Index with the real slots only: padded slots of vis_pos point at position 0, which is
-        # a visual token in pi0's layout, and a scatter would let them overwrite its flag.
-        rows = torch.arange(keep.shape[0], device=keep.device).unsqueeze(1).expand_as(vis_pos)
-        keep[rows[is_source], vis_pos[is_source]] = True
-        return SequenceState(hidden, state.position_ids, layout, state.extras).select(keep)
+            hidden = scatter_where(hidden, src_seq, merged, torch.gather(vis_valid, 1, src_slots))
+        # Write through the real slots only: padded slots of vis_pos point at position 0, which
+        # is a visual token in pi0's layout, and would overwrite its flag.
+        keep = scatter_where(~visual & layout.valid, vis_pos, torch.ones_like(is_source), is_source)
+        kept = host.with_counts(Role.VISUAL, [min(budget, c) for c in counts])  # the sources, per row
+        return SequenceState(hidden, state.position_ids, layout, state.extras).select(keep, kept)

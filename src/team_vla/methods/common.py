@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from team_vla.compress.base import SequenceState
-from team_vla.compress.layout import Role, TokenLayout, gather_tokens, pack_positions
+from team_vla.compress.layout import Role, TokenLayout, gather_tokens, scatter_where
 
 #: query rows a method may score visual tokens with
 QUERY_ROLES: dict[str, tuple[Role, ...]] = {
@@ -42,7 +42,7 @@ def check_cut_layers(field: str, value: int | Sequence[int], num_layers: int) ->
 
 def visual_slots(layout: TokenLayout) -> tuple[Tensor, Tensor]:
     """(B, Nv) sequence positions of the visual tokens (in sequence order) and their validity."""
-    return pack_positions(layout.visual)
+    return layout.pack_roles(Role.VISUAL)
 
 
 def query_attention(probs: Tensor, rows: Tensor, vis_pos: Tensor) -> Tensor:
@@ -84,9 +84,7 @@ def keep_visual(state: SequenceState, vis_pos: Tensor, keep_slots: Tensor) -> Se
     # Only the real slots: padded ones point at position 0, which is a visual token in some
     # models (pi0), and a scatter through them could clear a kept token there.
     real = torch.arange(vis_pos.shape[1], device=vis_pos.device).unsqueeze(0) < layout.visual.sum(dim=1, keepdim=True)
-    rows = torch.arange(vis_pos.shape[0], device=vis_pos.device).unsqueeze(1).expand_as(vis_pos)
-    keep[rows[real], vis_pos[real]] = keep_slots[real]
-    return state.select(keep)
+    return state.select(scatter_where(keep, vis_pos, keep_slots, real))
 
 
 def evenly_spaced(total: int, n: int) -> Tensor:

@@ -208,7 +208,7 @@ class EfficientVLACompressor(Compressor):
             slots = select_tokens(self._relevance, feats, valid, o.budget, o.key_tokens, o.alpha, o.diversity)
             out = keep_visual(state, vis_pos, slots)
         self._relevance = None
-        self.stats.visual_after_stage2 = out.layout.count(Role.VISUAL).tolist()
+        self.stats.defer("visual_after_stage2", out.layout.count(Role.VISUAL))
         return out
 
 

@@ -102,7 +102,7 @@ class FastVCompressor(Compressor):
             out = prune_by_scores(state, self._scores, self.budget(int(state.layout.count(Role.VISUAL).max())),
                                   self.options.per_view)
         self._scores = None
-        self.stats.visual_after_stage2 = out.layout.count(Role.VISUAL).tolist()
+        self.stats.defer("visual_after_stage2", out.layout.count(Role.VISUAL))
         return out
 
 

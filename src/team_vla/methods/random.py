@@ -15,6 +15,7 @@ import torch
 
 from team_vla.compress.api import register_method
 from team_vla.compress.base import Compressor, SequenceState, Timer
+from team_vla.compress.layout import Role
 from team_vla.methods.common import keep_visual, visual_in_view_order
 from team_vla.methods.options import MethodOptions, check_int
 
@@ -62,12 +63,13 @@ class RandomCompressor(Compressor):
                 if self._generator is None:
                     self._generator = torch.Generator().manual_seed(self.options.seed)
                 slots = torch.zeros_like(valid)
+                counts = state.layout.known_host().count(Role.VISUAL)
                 for b in range(slots.shape[0]):  # one draw per sample, in order
-                    count = int(valid[b].sum())
+                    count = counts[b]
                     chosen = torch.randperm(count, generator=self._generator)[: self.keep]
                     slots[b, chosen.to(slots.device)] = True
                 out = keep_visual(state, vis_pos, slots)
-        self.stats.visual_after_stage1 = out.layout.visual_per_view().tolist()
+        self.stats.defer("visual_after_stage1", out.layout.visual_per_view())
         return out
 
 

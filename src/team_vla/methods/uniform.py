@@ -52,7 +52,7 @@ class UniformCompressor(Compressor):
                 slots = torch.zeros_like(valid)
                 slots[:, evenly_spaced(n, self.keep).to(slots.device)] = True
                 out = keep_visual(state, vis_pos, slots & valid)
-        self.stats.visual_after_stage1 = out.layout.visual_per_view().tolist()
+        self.stats.defer("visual_after_stage1", out.layout.visual_per_view())
         return out
 
 

@@ -27,6 +27,7 @@ def find_anchors(
     text_emb: Tensor,
     text_mask: Tensor | None = None,
     scope: AnchorScope = "per_view",
+    validate: bool = True,
 ) -> Tensor:
     """Boolean anchor mask (B, V, P): the cosine argmax patch of each valid text token.
 
@@ -39,6 +40,9 @@ def find_anchors(
         text_emb: (B, L, D) text-token embeddings.
         text_mask: (B, L) bool, True for tokens that vote; None means all.
         scope: "per_view" or "joint".
+        validate: check on the device that every sample has a text token and the cosines
+            are finite (two device reads); False for a caller that knows the first from its
+            host counts and checks the second downstream (the model forward: its actions).
     """
     check_tensor("image_emb", image_emb, 4, "(B, V, P, D)")
     check_tensor("text_emb", text_emb, 3, "(B, L, D)")
@@ -60,7 +64,7 @@ def find_anchors(
         check_bool("text_mask", text_mask)
         if tuple(text_mask.shape) != (b, length):
             raise ValueError(f"text_mask has shape {tuple(text_mask.shape)}, expected {(b, length)}")
-    if length == 0 or not bool(text_mask.any(dim=1).all()):
+    if length == 0 or (validate and not bool(text_mask.any(dim=1).all())):
         raise ValueError("text_emb is empty for at least one sample: every sample needs >= 1 valid text token (L >= 1)")
     if scope not in ("per_view", "joint"):
         raise ValueError(f"scope must be 'per_view' or 'joint', got {scope!r}")
@@ -75,13 +79,15 @@ def find_anchors(
     if scope == "per_view":
         dots = torch.matmul(txt.unsqueeze(1), img.transpose(-1, -2))  # (B, V, L, P)
         sim = dots / img_norm.unsqueeze(2) / txt_norm[:, None, :, None]
-        _check_similarities(sim, image_emb, text_emb)
+        if validate:
+            _check_similarities(sim, image_emb, text_emb)
         best = sim.argmax(dim=-1)  # (B, V, L)
         hits = torch.zeros(b, v, p, device=img.device).scatter_add_(2, best, votes.unsqueeze(1).expand(b, v, length))
         return hits > 0
     dots = torch.matmul(txt, img.reshape(b, v * p, d).transpose(-1, -2))  # (B, L, V*P)
     sim = dots / img_norm.reshape(b, 1, v * p) / txt_norm.unsqueeze(-1)
-    _check_similarities(sim, image_emb, text_emb)
+    if validate:
+        _check_similarities(sim, image_emb, text_emb)
     best = sim.argmax(dim=-1)  # (B, L)
     hits = torch.zeros(b, v * p, device=img.device).scatter_add_(1, best, votes)
     return (hits > 0).reshape(b, v, p)

@@ -59,16 +59,23 @@ def _check_result(result: Tensor, *inputs: tuple[str, Tensor]) -> None:
         raise ValueError("similarities are not finite; the inputs hold extreme values")
 
 
-def rank_by_guidance(visual: Tensor, guide: Tensor, guide_mask: Tensor | None = None) -> Tensor:
-    """(B, N) float32: each visual token's maximum cosine similarity over the valid guides."""
+def rank_by_guidance(
+    visual: Tensor, guide: Tensor, guide_mask: Tensor | None = None, validate: bool = True
+) -> Tensor:
+    """(B, N) float32: each visual token's maximum cosine similarity over the valid guides.
+
+    ``validate=False`` skips the two device reads (every row has a guide; the similarities
+    are finite) for a caller that knows the first on the host and checks the second downstream.
+    """
     _check_pair("visual", visual, "guide", guide)
     _check_mask("guide_mask", guide_mask, tuple(guide.shape[:2]))
-    if guide.shape[1] == 0 or (guide_mask is not None and not bool(guide_mask.any(dim=1).all())):
+    if guide.shape[1] == 0 or (validate and guide_mask is not None and not bool(guide_mask.any(dim=1).all())):
         raise ValueError("guide is empty for at least one sample: every sample needs >= 1 guide token (G >= 1)")
     dots = torch.matmul(visual.float(), guide.float().transpose(1, 2))  # (B, N, G)
     norms = torch.linalg.vector_norm(visual, dim=-1, dtype=torch.float32).clamp_min(_EPS).unsqueeze(-1)
     sim = dots / norms / torch.linalg.vector_norm(guide, dim=-1, dtype=torch.float32).clamp_min(_EPS).unsqueeze(1)
-    _check_result(sim, ("visual", visual), ("guide", guide))
+    if validate:
+        _check_result(sim, ("visual", visual), ("guide", guide))
     if guide_mask is not None:
         sim = sim.masked_fill(~guide_mask.unsqueeze(1), float("-inf"))
     return sim.amax(dim=-1)
@@ -86,8 +93,13 @@ def merge_weights(sources: Tensor, targets: Tensor) -> Tensor:
     return sim.softmax(dim=-1)
 
 
-def soft_bipartite_merge(sources: Tensor, targets: Tensor, target_mask: Tensor | None = None) -> Tensor:
+def soft_bipartite_merge(
+    sources: Tensor, targets: Tensor, target_mask: Tensor | None = None, validate: bool = True
+) -> Tensor:
     """Merged sources (B, Ns, D): ``(S + W.T @ T) / (1 + W.T @ 1)``, in the input dtype.
+
+    ``validate=False`` skips the finiteness check of the weights (a device read) for a
+    caller that checks its result downstream.
 
     Each target spreads a unit weight over the sources (softmax over sources); each source
     becomes the weighted mean of itself and the weight it received. ``target_mask`` (B, Nt)
@@ -98,11 +110,13 @@ def soft_bipartite_merge(sources: Tensor, targets: Tensor, target_mask: Tensor |
     if sources.shape[1] == 0:
         raise ValueError("sources must hold at least one token (Ns >= 1), got Ns = 0")
     if targets.shape[1] == 0:
-        check_finite("sources", sources)
+        if validate:
+            check_finite("sources", sources)
         return sources.clone()
     src32, tgt32 = sources.float(), targets.float()  # one conversion each (no-ops for float32)
     weights = merge_weights(src32, tgt32)  # (B, Nt, Ns)
-    _check_result(weights, ("sources", sources), ("targets", targets))
+    if validate:
+        _check_result(weights, ("sources", sources), ("targets", targets))
     if target_mask is not None:
         weights = weights * target_mask.unsqueeze(-1).to(weights.dtype)
     absorbed = torch.matmul(weights.transpose(1, 2), tgt32)  # (B, Ns, D)

@@ -40,7 +40,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState
-from team_vla.compress.loop import WhenReplaced, before_mlp, run_layers
+from team_vla.compress.loop import WhenReplaced, before_mlp, layer_lengths, run_layers
 from team_vla.models.openvla_oft.config import LlamaTextConfig
 
 __all__ = [
@@ -111,16 +111,18 @@ def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
 
 
 def key_padding_masks(
-    valid: Tensor, dtype: torch.dtype, bias: Tensor | None = None
+    valid: Tensor, dtype: torch.dtype, bias: Tensor | None = None, padded: bool | None = None
 ) -> tuple[Tensor | None, Tensor | None]:
     """(B, S) real-token mask -> (SDPA mask, additive mask), both (B, 1, 1, S); None if no padding.
 
     Only padded *keys* are masked (as the official fork does): every query, padded or not,
     attends to all real tokens, so no row is empty and nothing becomes NaN. A per-key
     ``bias`` (B, S) (ToMe's log-size) is added to both masks, so SDPA gets a float mask.
+    ``padded``: whether any key is padding, when the caller knows it on the host (the
+    layout's counts); None reads it from ``valid`` (one device read).
     """
     if bias is None:
-        if bool(valid.all()):
+        if not (padded if padded is not None else not bool(valid.all())):
             return None, None
         bool_mask = valid[:, None, None, :]
         additive = torch.zeros(bool_mask.shape, dtype=dtype, device=valid.device)
@@ -344,20 +346,22 @@ class LlamaBackbone(nn.Module):
         if causal:
             masks = WhenReplaced(lambda layout, bias, pos: causal_masks(layout.valid, pos, dtype, bias))
         else:
-            masks = WhenReplaced(lambda layout, bias, pos: key_padding_masks(layout.valid, dtype, bias))
+            masks = WhenReplaced(
+                lambda layout, bias, pos: key_padding_masks(layout.valid, dtype, bias, layout.padded)
+            )
 
         def step(i: int, state: SequenceState, want: bool) -> tuple[SequenceState, Tensor | None, bool]:
             stats = compressor.stats
             if i in compressor.skip_layers:  # a removed layer: identity, no compute
-                for lengths in (stats.seq_len_per_layer, stats.kv_len_per_layer, stats.mlp_len_per_layer):
-                    lengths.append([0] * state.layout.batch_size)
+                for series in ("seq_len_per_layer", "kv_len_per_layer", "mlp_len_per_layer"):
+                    stats.append_layer(series, [0] * state.layout.batch_size)
                 if kv_cache is not None:
                     kv_cache.append(None)
                 return state, None, False
-            seq = state.layout.lengths().tolist()
-            stats.seq_len_per_layer.append(seq)
+            seq = layer_lengths(state.layout)
+            stats.append_layer("seq_len_per_layer", seq)
             cos, sin = rope(state.position_ids)
-            keys_seen: list[list[int]] = []
+            keys_seen: list[Tensor] = []
             hook = _kv_hook(compressor, i, state, keys_seen) if i in compressor.kv_layers else None
             if hook is not None and state.attention_bias is not None:
                 hook = _no_bias_with_extended_keys(hook)
@@ -369,7 +373,7 @@ class LlamaBackbone(nn.Module):
                 kv_hook=hook, probs_beside=compressor.probs_beside_sdpa,
                 kv_out=used if kv_cache is not None else None, **extra,
             )
-            stats.kv_len_per_layer.append(keys_seen[0] if keys_seen else seq)
+            stats.append_layer("kv_len_per_layer", keys_seen[0] if keys_seen else seq)
             if kv_cache is not None:
                 k, v, extended = used[0]
                 own = extended is None
@@ -391,13 +395,14 @@ def _extended_causal_masks(state: SequenceState, dtype: torch.dtype) -> KeyMasks
     return masks
 
 
-def _kv_hook(compressor: Compressor, layer: int, state: SequenceState, keys_seen: list[list[int]]) -> KVHook:
-    """``transform_kv`` bound to one layer; an extended key set's per-sample size goes to ``keys_seen``."""
+def _kv_hook(compressor: Compressor, layer: int, state: SequenceState, keys_seen: list[Tensor]) -> KVHook:
+    """``transform_kv`` bound to one layer; an extended key set's (B,) per-sample size goes to
+    ``keys_seen`` (a device tensor: the stats convert it when read)."""
 
     def hook(k: Tensor, v: Tensor) -> tuple[Tensor, ...]:
         out = compressor.transform_kv(layer, k, v, state)
         if len(out) == 3:
-            keys_seen.append(out[2].sum(dim=1).tolist())
+            keys_seen.append(out[2].sum(dim=1))
         return out
 
     return hook

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
 from team_vla.compress.host import CompressorHost
-from team_vla.compress.layout import TokenLayout
+from team_vla.compress.layout import TokenLayout, gather_tokens, pack_positions
 from team_vla.models.openvla_oft import checkpoint as ckpt
 from team_vla.models.openvla_oft.backbone import LlamaBackbone
 from team_vla.models.openvla_oft.config import OFTConfig
@@ -299,14 +299,7 @@ class OpenVLAOFT(ProcessorSlot, CompressorHost, nn.Module):
             )
             state = SequenceState(hidden, position_ids, layout, extras={"pixel_values": pixel_values, "frames": frames})
             state = lm(state, self._compressor, timing if self.profile_layers else None)
-            readout = state.layout.readout
-            counts = readout.sum(dim=1).tolist()
-            if any(c != cfg.num_readout for c in counts):
-                raise ValueError(
-                    f"each sample must keep exactly {cfg.num_readout} read-out positions, got {counts} "
-                    f"(a compressor removed or added read-out tokens)"
-                )
-            actions_hidden = state.hidden[readout].reshape(b, cfg.num_readout, -1)
+            actions_hidden = read_out(state, cfg.num_readout)
         with Timer(timing, "head", dev):
             normalized = self.action_head(actions_hidden)
         stats = self._compressor.stats
@@ -393,8 +386,36 @@ class OpenVLAOFT(ProcessorSlot, CompressorHost, nn.Module):
             attention_mask=inputs.get("attention_mask"),
             instruction_mask=inputs.get("instruction_mask"),
         )
-        normalized = out.normalized_actions.float().cpu().numpy()
+        normalized = out.normalized_actions.float().cpu().numpy()  # the forward's one read of its result
+        check_finite_actions(normalized)
         return self.unnormalize_actions(normalized, key)
+
+
+def read_out(state: SequenceState, num_readout: int) -> Tensor:
+    """(B, num_readout, D): the hidden states at the read-out positions, in order.
+
+    The read-out counts come from the layout's host counts (no device read; counted once
+    when a method's layout carries none) and must equal ``num_readout`` in every row.
+    """
+    layout = state.layout
+    counts = layout.known_host().readout()
+    if any(c != num_readout for c in counts):
+        raise ValueError(
+            f"each sample must keep exactly {num_readout} read-out positions, got {list(counts)} "
+            f"(a compressor removed or added read-out tokens)"
+        )
+    index, _ = pack_positions(layout.readout, counts)
+    return gather_tokens(state.hidden, index)
+
+
+def check_finite_actions(actions: np.ndarray) -> None:
+    """The forward checks no activation on the device (that would stall it); NaN/inf in the
+    weights or inputs reach the actions, so they are checked here, on the host copy."""
+    if not np.isfinite(actions).all():
+        raise ValueError(
+            f"the model produced {int((~np.isfinite(actions)).sum())} non-finite action values: "
+            "the weights or the inputs (images, proprio) hold NaN/inf or extreme values"
+        )
 
 
 def _recipe_name(full_name: str) -> str:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -71,6 +72,11 @@ def default_prompt_roles(ids_after_bos: list[int]) -> tuple[list[Role], bool]:
     return roles, False
 
 
+def _host_array(t: Tensor, dtype: torch.dtype) -> np.ndarray:
+    """A prompt tensor as a numpy array (zero-copy for the CPU tensors the processor makes)."""
+    return t.detach().to("cpu", dtype).numpy()
+
+
 def split_prompts(
     input_ids: Tensor, attention_mask: Tensor | None, instruction_mask: Tensor | None, bos_id: int
 ) -> list[PromptRow]:
@@ -80,25 +86,27 @@ def split_prompts(
     b, t = input_ids.shape
     if b < 1 or t < 1:
         raise ValueError(f"input_ids must be non-empty, got shape {(b, t)}")
+    # The prompt tensors are host data (the processor's output): read them as numpy arrays,
+    # once each; a caller that passes device tensors pays one copy per tensor here.
     if attention_mask is None:
         lengths = [t] * b
     else:
         if tuple(attention_mask.shape) != (b, t):
             raise ValueError(f"attention_mask must have shape {(b, t)}, got {tuple(attention_mask.shape)}")
-        am = attention_mask.detach().to("cpu", torch.long)
-        if bool(((am != 0) & (am != 1)).any()):
+        am = _host_array(attention_mask, torch.long)
+        if ((am != 0) & (am != 1)).any():
             raise ValueError("attention_mask must hold only 0 and 1")
-        lengths = am.sum(dim=1).tolist()
+        lengths = [int(n) for n in am.sum(axis=1)]
         for i, n in enumerate(lengths):
-            if n < 1 or bool(am[i, :n].eq(0).any()) or bool(am[i, n:].ne(0).any()):
+            if n < 1 or (am[i, :n] == 0).any() or (am[i, n:] != 0).any():
                 raise ValueError(
                     f"attention_mask row {i} must be right-padded (ones, then zeros) with at least one 1, "
                     f"got {am[i].tolist()}"
                 )
     if instruction_mask is not None and tuple(instruction_mask.shape) != (b, t):
         raise ValueError(f"instruction_mask must have shape {(b, t)}, got {tuple(instruction_mask.shape)}")
-    ids_all = input_ids.detach().to("cpu", torch.long).tolist()
-    inst_all = instruction_mask.detach().to("cpu", torch.bool).tolist() if instruction_mask is not None else None
+    ids_all = _host_array(input_ids, torch.long).tolist()
+    inst_all = _host_array(instruction_mask, torch.bool).tolist() if instruction_mask is not None else None
     rows = []
     for i in range(b):
         ids = ids_all[i][: lengths[i]]

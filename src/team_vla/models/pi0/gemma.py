@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState
-from team_vla.compress.loop import WhenReplaced, before_mlp, run_layers
+from team_vla.compress.loop import WhenReplaced, before_mlp, layer_lengths, run_layers
 from team_vla.models.pi0.config import GemmaConfig
 
 __all__ = [
@@ -175,10 +175,12 @@ class PrefixKV:
     bias: Tensor | None = None  # (B, S_l) additive per-key bias (ToMe's log-size), or None
 
 
-def key_mask(valid: Tensor, bias: Tensor | None, dtype: torch.dtype) -> Tensor | None:
-    """(B, 1, 1, S) mask over keys: None (nothing masked), bool, or additive float with ``bias``."""
+def key_mask(valid: Tensor, bias: Tensor | None, dtype: torch.dtype, padded: bool | None = None) -> Tensor | None:
+    """(B, 1, 1, S) mask over keys: None (nothing masked), bool, or additive float with ``bias``.
+    ``padded``: whether any key is padding when known on the host; None reads ``valid``."""
     if bias is None:
-        return None if bool(valid.all()) else valid[:, None, None, :]
+        padded = padded if padded is not None else not bool(valid.all())
+        return valid[:, None, None, :] if padded else None
     additive = bias.to(dtype)[:, None, None, :].clone()
     return additive.masked_fill_(~valid[:, None, None, :], torch.finfo(dtype).min)
 
@@ -211,18 +213,18 @@ class PrefixGemma(nn.Module):
         cfg = self.cfg
         dtype = state.hidden.dtype
         rope = WhenReplaced(lambda pos: rope_cos_sin(pos, cfg.head_dim, cfg.rope_theta, dtype))
-        masks = WhenReplaced(lambda layout, bias: key_mask(layout.valid, bias, dtype))
+        masks = WhenReplaced(lambda layout, bias: key_mask(layout.valid, bias, dtype, layout.padded))
         valid = WhenReplaced(lambda layout: layout.valid)
         kv: list[PrefixKV] = []
         last = len(self.layers) - 1
 
         def step(i: int, state: SequenceState, want: bool) -> tuple[SequenceState, Tensor | None, bool]:
             layer = self.layers[i]
-            lengths = state.layout.lengths().tolist()
-            compressor.stats.seq_len_per_layer.append(lengths)
-            compressor.stats.kv_len_per_layer.append(list(lengths))  # the prefix never extends its key set
+            lengths = layer_lengths(state.layout)
+            compressor.stats.append_layer("seq_len_per_layer", lengths)
+            compressor.stats.append_layer("kv_len_per_layer", lengths)  # the prefix never extends its key set
             if i in compressor.skip_layers or (i == last and not (need_hidden or want)):
-                compressor.stats.mlp_len_per_layer.append([0] * state.layout.batch_size)  # no MLP runs
+                compressor.stats.append_layer("mlp_len_per_layer", [0] * state.layout.batch_size)  # no MLP runs
             cos, sin = rope(state.position_ids)
             bias = state.attention_bias
             x = state.hidden

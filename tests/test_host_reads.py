@@ -1,0 +1,141 @@
+"""The eager forward reads the device only where it must (issue 18, item 1).
+
+A read is any call of ``Tensor.item``, ``Tensor.tolist``, ``Tensor.__bool__``,
+``Tensor.nonzero`` or ``Tensor.cpu`` during one ``predict_action`` (on CUDA each is a stall
+of the whole stream, and none can sit inside a captured graph). Every registered method has
+its count here; a method that reads more than the bucket choice and the actions says where
+and why in its docstring. The lazy statistics hold the same values as reading the device
+at every layer did, and every host count a layout carries equals the device's.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+from typing import Any, Iterator
+
+import numpy as np
+import pytest
+import torch
+
+import team_vla
+from team_vla.compress import loop
+from team_vla.compress.api import registry
+from team_vla.compress.layout import HostCounts, TokenLayout
+
+from methods_helpers import INSTRUCTIONS, batch_inputs, frames, single, small_model
+
+DEPTH = 8
+#: host reads of one predict_action on the DEPTH-layer tiny model (third query of an episode)
+READS = {
+    "none": 1,  # the actions
+    "team": 2,  # stage 1's kept counts (the new width), the actions
+    "random": 2,  # the kept counts, the actions
+    "uniform": 2,
+    "fastv": 2,
+    "efficientvla": 2,
+    "tome": 25,  # per merge layer: the kept counts, the packed visual width, its stats (see tome.py)
+    "sparsevlm": 28,  # per pruning layer: counts, recycling clusters per sample (see sparsevlm.py)
+    "vla_cache": 7,  # static-patch detection on the host, the extended key set's padding (see vla_cache.py)
+    "specprune": 11,  # the static/dynamic stages' host-side selection (see specprune.py)
+}
+TEMPORAL = ("vla_cache", "specprune")
+_READERS = ("item", "tolist", "__bool__", "nonzero", "cpu")
+
+
+@contextlib.contextmanager
+def counting_reads() -> Iterator[collections.Counter]:
+    """Count the calls of each device-reading Tensor method inside the block."""
+    counts: collections.Counter = collections.Counter()
+    originals = {name: getattr(torch.Tensor, name) for name in _READERS}
+
+    def counted(name: str, original: Any) -> Any:
+        def call(self: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
+            counts[name] += 1
+            return original(self, *args, **kwargs)
+
+        return call
+
+    for name, original in originals.items():
+        setattr(torch.Tensor, name, counted(name, original))
+    try:
+        yield counts
+    finally:
+        for name, original in originals.items():
+            setattr(torch.Tensor, name, original)
+
+
+def _attach(model: Any, name: str) -> None:
+    entry = registry()[name]
+    if name == "team":
+        team_vla.compress(model, "team", preset="libero_goal", merge_layer=4)
+    elif entry.options is None:
+        team_vla.compress(model, name)
+    else:
+        options = entry.options()
+        team_vla.compress(model, options.fit_to_depth(DEPTH) if hasattr(options, "fit_to_depth") else options)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return small_model(DEPTH)
+
+
+def test_every_registered_method_has_its_read_count() -> None:
+    assert set(registry()) <= set(READS), f"add the host-read count of {set(registry()) - set(READS)}"
+
+
+@pytest.mark.parametrize("name", sorted(READS))
+def test_one_predict_action_reads_the_device_only_where_it_must(model, name: str) -> None:
+    _attach(model, name)
+    model.reset()
+    prop = np.zeros(8)
+    for seed in (0, 1) if name in TEMPORAL else (0,):  # temporal methods compare with earlier queries
+        model.predict_action(frames(seed), INSTRUCTIONS[0], prop, "libero_spatial_no_noops")
+    with counting_reads() as counts:
+        model.predict_action(frames(2), INSTRUCTIONS[0], prop, "libero_spatial_no_noops")
+    assert sum(counts.values()) == READS[name], dict(counts)
+    stats = model.last_stats
+    assert len(stats.seq_len_per_layer) == DEPTH and stats.visual_in == [512]  # readable after the forward
+
+
+def test_oft_team_reads_at_most_twice() -> None:
+    assert READS["team"] <= 2 and READS["none"] <= 2
+
+
+@pytest.mark.parametrize("name", sorted(READS))
+def test_lazy_statistics_equal_reading_the_device_at_every_layer(model, name: str, monkeypatch) -> None:
+    """Run the batch of 3 twice: as built (host counts, device tensors converted at the end),
+    and with every per-layer length read from the device on the spot while checking that each
+    layout's host counts equal the device's: the statistics must be identical."""
+    inputs = batch_inputs(model, 3)
+    if name in TEMPORAL:  # one episode per compressor: one sample
+        inputs = single(inputs, 0)
+
+    def run() -> dict:
+        _attach(model, name)
+        model.reset()
+        for _ in range(2 if name in TEMPORAL else 1):
+            out = model.forward_tokens(**inputs)
+        stats = model.last_stats.as_dict()
+        stats.pop("timings_ms")
+        stats["kept_patches"] = model.last_stats.kept_patches
+        return {"stats": stats, "actions": out.normalized_actions}
+
+    lazy = run()
+    seen = []
+
+    def eager_lengths(layout: TokenLayout) -> list[int]:
+        if layout.host is not None:
+            assert layout.host == HostCounts.of(layout.roles, layout.readout), "stale host counts"
+        seen.append(layout)
+        return layout.lengths().tolist()
+
+    monkeypatch.setattr(loop, "layer_lengths", eager_lengths)
+    from team_vla.models.openvla_oft import backbone
+
+    monkeypatch.setattr(backbone, "layer_lengths", eager_lengths)
+    eager = run()
+    assert seen, "the loop never asked for lengths"
+    assert eager["stats"] == lazy["stats"]
+    assert torch.equal(eager["actions"], lazy["actions"])
