@@ -139,3 +139,57 @@ def test_lazy_statistics_equal_reading_the_device_at_every_layer(model, name: st
     assert seen, "the loop never asked for lengths"
     assert eager["stats"] == lazy["stats"]
     assert torch.equal(eager["actions"], lazy["actions"])
+
+
+# ---------------------------------------------------------------------------- buckets
+#: a fine ladder for the check (the default ladder is docs/results.md's choice)
+LADDER = tuple(range(16, 1025, 16))
+
+
+def _kept(out: Any) -> list[list[tuple[int, int, int]]]:
+    """Per sample, (role, view, patch) of every real position of the final sequence."""
+    lay = out.layout
+    return [
+        list(zip(lay.roles[b][lay.valid[b]].tolist(), lay.views[b][lay.valid[b]].tolist(),
+                 lay.patches[b][lay.valid[b]].tolist()))
+        for b in range(lay.batch_size)
+    ]
+
+
+@pytest.fixture(scope="module")
+def model6():
+    return small_model(6)
+
+
+@pytest.mark.parametrize("name", sorted(READS))
+def test_padding_to_buckets_changes_no_action_and_no_kept_set(model6, name: str) -> None:
+    """Batch 3 and batch 1: the forward padded to the ladder (prompt and every shortened
+    sequence) gives the unpadded forward's actions (rel. L2 <= 1e-6) and kept tokens."""
+    inputs = batch_inputs(model6, 3)
+    cases = [single(inputs, 0)] if name in TEMPORAL else [inputs, single(inputs, 1)]
+    for x in cases:
+        results = []
+        for buckets in (None, LADDER):
+            model6.buckets = buckets
+            _attach(model6, name)
+            model6.reset()
+            for _ in range(2 if name in TEMPORAL else 1):
+                out = model6.forward_tokens(**x)
+            results.append(out)
+        model6.buckets = None
+        plain, padded = results
+        a, b = plain.normalized_actions, padded.normalized_actions
+        assert float((a - b).norm() / a.norm()) <= 1e-6, name
+        assert _kept(plain) == _kept(padded)
+        width = padded.final_hidden_states.shape[1]
+        if name not in ("vla_cache", "sparsevlm"):  # see their docstrings: they keep their own widths
+            assert width in LADDER, (name, width)
+
+
+def test_buckets_are_checked() -> None:
+    model = small_model(2)
+    for bad in ((), (16, 8), (0, 16), (16.0,), "abc"):
+        with pytest.raises(ValueError, match="buckets must be"):
+            model.buckets = bad
+    model.buckets = [16, 32]
+    assert model.buckets == (16, 32)

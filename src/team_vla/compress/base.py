@@ -100,6 +100,21 @@ class SequenceState:
     def valid(self) -> Tensor:
         return self.layout.valid
 
+    def padded_to(self, width: int) -> "SequenceState":
+        """This state with padding positions appended up to ``width`` (zero hidden states,
+        position 0, PAD roles): attention masks them as keys, so the real tokens' results
+        do not change."""
+        extra = width - self.hidden.shape[1]
+        if extra <= 0:
+            return self
+        b, _, d = self.hidden.shape
+        hidden = torch.cat([self.hidden, self.hidden.new_zeros(b, extra, d)], dim=1)
+        position_ids = torch.cat([self.position_ids, self.position_ids.new_zeros(b, extra)], dim=1)
+        bias = self.attention_bias
+        if bias is not None:
+            bias = torch.cat([bias, bias.new_zeros(b, extra)], dim=1)
+        return replace(self, hidden=hidden, position_ids=position_ids, layout=self.layout.padded_to(width), attention_bias=bias)
+
     def select(self, keep: Tensor, host: HostCounts | None = None) -> "SequenceState":
         """Keep the positions where ``keep`` (B, S) is True; rows are packed and padded.
 
@@ -111,14 +126,20 @@ class SequenceState:
             host = HostCounts.of(layout.roles, layout.readout, keep & layout.valid)
         if host == layout.known_host():
             return self  # nothing removed: keep the very same tensors (bit-identical path)
-        index, valid = layout.pack_index(keep, host.lengths())
+        index, valid = layout.pack_index(keep, host.lengths(), layout.bucket_width(max(host.lengths(), default=0)))
         return self.take(index, valid, host)
 
     def take(self, index: Tensor, valid: Tensor, host: HostCounts | None = None) -> "SequenceState":
         """The sequence ``old[:, index]`` (B, S') with ``~valid`` slots as padding: any order
         (ToMe's code order puts the unmerged tokens before the merged ones). ``host``: the
-        kept positions' role counts when the caller knows them."""
+        kept positions' role counts when the caller knows them. The result is padded up to
+        the layout's next bucket width."""
         layout = self.layout
+        width = layout.bucket_width(index.shape[1])
+        if width > index.shape[1]:
+            pad = width - index.shape[1]
+            index = torch.cat([index, index.new_zeros(index.shape[0], pad)], dim=1)
+            valid = torch.cat([valid, valid.new_zeros(valid.shape[0], pad)], dim=1)
         hidden = gather_tokens(self.hidden, index)
         hidden = torch.where(valid.unsqueeze(-1), hidden, torch.zeros_like(hidden))
         position_ids = torch.where(valid, gather_tokens(self.position_ids, index), 0)
@@ -126,7 +147,8 @@ class SequenceState:
         if bias is not None:
             bias = torch.where(valid, gather_tokens(bias, index), torch.zeros((), dtype=bias.dtype, device=bias.device))
         return replace(
-            self, hidden=hidden, position_ids=position_ids, layout=layout.gather(index, valid, host), attention_bias=bias
+            self, hidden=hidden, position_ids=position_ids, layout=layout.gather(index, valid, host).with_host(),
+            attention_bias=bias,
         )
 
 
@@ -273,6 +295,9 @@ class Compressor:
     #: True if the method also reads the frames of the env steps between its queries
     #: (:meth:`observe_step_frames`); the rollout then processes every step's observation
     needs_step_frames: bool = False
+    #: False for a method that indexes its own state by the unpadded sequence (VLA-Cache's
+    #: KV cache): the model then pads nothing to buckets while it is attached
+    pads_to_buckets: bool = True
 
     def __init__(self) -> None:
         self.stats = CompressionStats()

@@ -9,6 +9,7 @@ of the temporal methods) the same way everywhere.
 from __future__ import annotations
 
 from team_vla.compress.base import Compressor
+from team_vla.compress.layout import check_buckets
 
 
 class CompressorHost:
@@ -22,6 +23,18 @@ class CompressorHost:
     num_backbone_layers: int  # a property of each model
     #: True if the forward can hand a method its 0-255 camera frames (``extras["frames"]``)
     passes_frames: bool = False
+
+    #: sequence widths the layer loop pads to (the prompt, and every sequence a method
+    #: shortens), so that a compiled forward meets few shapes; None: no padding
+    _buckets: tuple[int, ...] | None = None
+
+    @property
+    def buckets(self) -> tuple[int, ...] | None:
+        return self._buckets
+
+    @buckets.setter
+    def buckets(self, value: object) -> None:
+        self._buckets = check_buckets(value)
 
     @property
     def compressor(self) -> Compressor:

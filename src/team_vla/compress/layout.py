@@ -108,6 +108,8 @@ class TokenLayout:
         grid: patches per side of each view's square grid.
         host: per-row role counts when known on the host (see the module docstring), else
             None: the queries that need them then read the device.
+        buckets: the ladder of sequence widths a shortened sequence is padded up to (see
+            :func:`bucket_width`); None: no padding beyond the longest row.
     """
 
     roles: Tensor
@@ -117,6 +119,7 @@ class TokenLayout:
     num_views: int
     grid: int
     host: HostCounts | None = field(default=None, compare=False)
+    buckets: tuple[int, ...] | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         shape = self.roles.shape
@@ -210,6 +213,31 @@ class TokenLayout:
         """The per-row role counts: the carried ones, or counted now (one device read)."""
         return self.host if self.host is not None else HostCounts.of(self.roles, self.readout)
 
+    def bucket_width(self, length: int) -> int:
+        """The width a sequence whose longest row holds ``length`` tokens is padded to."""
+        return bucket_width(length, self.buckets)
+
+    def padded_to(self, width: int) -> "TokenLayout":
+        """This layout with PAD positions appended up to ``width`` (>= its width)."""
+        extra = width - self.seq_len
+        if extra < 0:
+            raise ValueError(f"cannot pad a layout of width {self.seq_len} to {width}")
+        if extra == 0:
+            return self
+
+        def grow(t: Tensor, fill: int | bool) -> Tensor:
+            return torch.cat([t, torch.full((t.shape[0], extra), fill, dtype=t.dtype, device=t.device)], dim=1)
+
+        return replace(
+            self, roles=grow(self.roles, int(Role.PAD)), views=grow(self.views, -1), patches=grow(self.patches, -1),
+            readout=grow(self.readout, False),
+        )
+
+    def with_host(self) -> "TokenLayout":
+        """This layout carrying its host counts (counted now, one device read, if it had none),
+        so that the layers after a gather ask nothing of the device."""
+        return self if self.host is not None else replace(self, host=self.known_host())
+
     @property
     def padded(self) -> bool:
         """True if some position is padding: from the host counts when carried (no device read)."""
@@ -232,19 +260,22 @@ class TokenLayout:
         return self.readout.sum(dim=1)
 
     # ------------------------------------------------------------------ transformation
-    def pack_index(self, keep: Tensor, counts: Sequence[int] | None = None) -> tuple[Tensor, Tensor]:
+    def pack_index(
+        self, keep: Tensor, counts: Sequence[int] | None = None, width: int | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Index that packs the kept positions of each row to the left, order preserved.
 
         Returns ``(index, valid)``: ``index`` (B, S') long into the old sequence (padded slots
         point at position 0), ``valid`` (B, S') bool. S' is the largest kept count
-        (``max(counts)`` when the per-row kept counts are given: no device read).
+        (``max(counts)`` when the per-row kept counts are given: no device read), or
+        ``width`` (a bucket, at least the largest count).
         """
         if keep.shape != self.roles.shape or keep.dtype != torch.bool:
             raise ValueError(
                 f"keep must be a bool tensor of shape {tuple(self.roles.shape)}, "
                 f"got {keep.dtype} {tuple(keep.shape)}"
             )
-        return pack_positions(keep & self.valid, counts)
+        return pack_positions(keep & self.valid, counts, width)
 
     def gather(self, index: Tensor, valid: Tensor, host: HostCounts | None = None) -> "TokenLayout":
         """The layout of the sequence ``old[:, index]`` with ``~valid`` slots as padding
@@ -273,21 +304,26 @@ class TokenLayout:
         )
 
 
-def pack_positions(mask: Tensor, host_counts: Sequence[int] | None = None) -> tuple[Tensor, Tensor]:
+def pack_positions(
+    mask: Tensor, host_counts: Sequence[int] | None = None, width: int | None = None
+) -> tuple[Tensor, Tensor]:
     """Positions of the True entries of each row of a (B, S) bool mask, packed to the left.
 
-    Returns ``(index, valid)``, both (B, W) with W the largest row count: ``index`` holds the
-    positions in order (padded slots point at 0), ``valid`` marks the real slots.
-    ``host_counts``: the per-row True counts when the caller knows them (the width then
-    costs no device read; they must be right).
+    Returns ``(index, valid)``, both (B, W) with W the largest row count (or ``width``, at
+    least that: a bucket): ``index`` holds the positions in order (padded slots point at
+    0), ``valid`` marks the real slots. ``host_counts``: the per-row True counts when the
+    caller knows them (the width then costs no device read; they must be right).
     """
     counts = mask.sum(dim=1)
-    if host_counts is not None:
-        width = max(host_counts, default=0)
-    else:
-        width = int(counts.max().item()) if counts.numel() else 0
+    if width is None:
+        if host_counts is not None:
+            width = max(host_counts, default=0)
+        else:
+            width = int(counts.max().item()) if counts.numel() else 0
     # A stable sort puts the True positions first, each in its original order.
     order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :width]
+    if order.shape[1] < width:  # a bucket wider than the sequence: padded slots
+        order = torch.cat([order, order.new_zeros(order.shape[0], width - order.shape[1])], dim=1)
     valid = torch.arange(width, device=mask.device).unsqueeze(0) < counts.unsqueeze(1)
     return torch.where(valid, order, torch.zeros_like(order)), valid
 
@@ -300,6 +336,31 @@ def gather_tokens(x: Tensor, index: Tensor) -> Tensor:
     """
     rows = torch.arange(x.shape[0], device=x.device).unsqueeze(1)
     return x[rows, index]
+
+
+def check_buckets(buckets: object) -> tuple[int, ...] | None:
+    """``buckets`` as a strictly increasing tuple of positive ints (None stays None), or a ValueError."""
+    if buckets is None:
+        return None
+    try:
+        ladder = tuple(buckets)  # type: ignore[arg-type]
+    except TypeError:
+        raise ValueError(f"buckets must be None or a sequence of increasing positive integers, got {buckets!r}") from None
+    if not ladder or any(isinstance(b, bool) or not isinstance(b, int) or b < 1 for b in ladder) or any(
+        a >= b for a, b in zip(ladder, ladder[1:])
+    ):
+        raise ValueError(f"buckets must be None or a non-empty sequence of increasing positive integers, got {buckets!r}")
+    return ladder
+
+
+def bucket_width(length: int, buckets: Sequence[int] | None) -> int:
+    """The smallest bucket >= ``length``; ``length`` itself without a ladder or past its top
+    (that input runs at its own width: the eager fallback of a compiled model)."""
+    if buckets:
+        for b in buckets:
+            if b >= length:
+                return b
+    return length
 
 
 def scatter_where(x: Tensor, index: Tensor, values: Tensor, where: Tensor) -> Tensor:

@@ -40,6 +40,8 @@ of a batch gets its own raters, heads and ranking (the reference is batch 1). A 
 takes its cluster centre's position with ``positions="original"``. ``recycle``,
 ``positions``, ``top_heads``, ``rope_correction`` and ``fractions`` default to the version's
 values and can be set one by one (ablations).
+
+Host reads (tests/test_host_reads.py): 28 per query on the 8-layer test model. Each pruning layer reads its kept counts, and the recycled tokens' count and clusters for each sample (variable sizes, picked on the host). It also builds its own layout, so it is not padded to buckets.
 """
 
 from __future__ import annotations

@@ -58,6 +58,8 @@ Choices and deviations, on purpose:
   static the output equals the plain model bit for bit.
 * Batch: one episode per compressor; a batch > 1 is refused (serve's ``RowwiseCompressor``
   gives each row its own compressor). ``layer_skip`` (off in the release) is not offered.
+
+Host reads (tests/test_host_reads.py): 11 per query on the 8-layer test model. The static and dynamic stages choose their tokens on the host: flags, counts and a prompt-length read per stage.
 """
 
 from __future__ import annotations

@@ -23,6 +23,8 @@ code, each layer merges between its attention residual and its MLP (the ``before
 hook), from that layer's keys, so every layer's MLP (the last one's too) runs on ``r``
 fewer tokens. With a constant ``r`` every sample of a batch keeps the same count, and
 padding never enters the metric.
+
+Host reads (tests/test_host_reads.py): 25 per query on the 8-layer test model, 3 per merge layer: the kept counts after the merge (ToMe's order is gathered by ``take``), the packed visual width, and its stats.
 """
 
 from __future__ import annotations
@@ -176,8 +178,11 @@ class ToMeCompressor(Compressor):
         index, valid = layout.pack_index(keep)
         if self.options.order == "tome":
             index = _visual_in_order(index, layout.visual, gather_tokens(vis_pos, order))
-        self._sizes = torch.where(valid, gather_tokens(all_sizes, index), torch.ones_like(index, dtype=torch.float32))
-        return SequenceState(hidden, state.position_ids, layout, state.extras, bias).take(index, valid)
+        sizes = torch.where(valid, gather_tokens(all_sizes, index), torch.ones_like(index, dtype=torch.float32))
+        out = SequenceState(hidden, state.position_ids, layout, state.extras, bias).take(index, valid)
+        pad = out.hidden.shape[1] - sizes.shape[1]  # take pads to the layout's bucket
+        self._sizes = torch.cat([sizes, sizes.new_ones(sizes.shape[0], pad)], dim=1) if pad else sizes
+        return out
 
 
 def _visual_in_order(index: Tensor, visual: Tensor, ordered: Tensor) -> Tensor:

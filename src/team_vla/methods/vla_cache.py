@@ -50,6 +50,8 @@ Choices (peers-temporal.md 1(c), (f)):
   model bit for bit; the repo runs eager attention in its baseline too, which hides this cost.
 * Batch: one episode per compressor; a batch > 1 is refused (serve's ``RowwiseCompressor``
   gives each row its own compressor).
+
+Host reads (tests/test_host_reads.py): 7 per query on the 8-layer test model. Static-patch detection and relevance ranking run on the host between queries, and the reduced sequence is checked against the cache. It is never padded to buckets, because the cache is indexed by the unpadded sequence.
 """
 
 from __future__ import annotations
@@ -160,6 +162,9 @@ class VLACacheCompressor(FrameDiffCompressor):
     name = "vla_cache"
     options_type = VLACacheOptions
     options: VLACacheOptions
+    #: its KV cache is indexed by the unpadded sequence's positions, and it tells a full forward
+    #: from a reduced one by the key count: no bucket padding while it is attached
+    pads_to_buckets = False
 
     def check_model(self, num_layers: int) -> None:
         o = self.options

@@ -14,7 +14,7 @@ contract of :mod:`team_vla.compress.base`; ``self.compressor`` is the identity b
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -297,7 +297,10 @@ class OpenVLAOFT(ProcessorSlot, CompressorHost, nn.Module):
             hidden, position_ids, layout = assemble_sequence(
                 rows, token_emb, patches, proprio_emb, flat[-1], cfg.num_readout, self.vision_backbone.grid
             )
+            buckets = self.buckets if self._compressor.pads_to_buckets else None
+            layout = replace(layout, buckets=buckets)  # shortened sequences are padded to a bucket
             state = SequenceState(hidden, position_ids, layout, extras={"pixel_values": pixel_values, "frames": frames})
+            state = state.padded_to(layout.bucket_width(layout.seq_len))  # the prompt too
             state = lm(state, self._compressor, timing if self.profile_layers else None)
             actions_hidden = read_out(state, cfg.num_readout)
         with Timer(timing, "head", dev):
