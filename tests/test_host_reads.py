@@ -40,6 +40,14 @@ READS = {
     "specprune": 11,  # the static/dynamic stages' host-side selection (see specprune.py)
 }
 TEMPORAL = ("vla_cache", "specprune")
+
+
+
+def _params(default: tuple[str, ...]) -> list:
+    """Every method; those outside ``default`` marked slow (the default run's time budget)."""
+    return [pytest.param(n, marks=() if n in default else pytest.mark.slow) for n in sorted(READS)]
+
+
 _READERS = ("item", "tolist", "__bool__", "nonzero", "cpu")
 
 
@@ -103,7 +111,7 @@ def test_oft_team_reads_at_most_twice() -> None:
     assert READS["team"] <= 2 and READS["none"] <= 2
 
 
-@pytest.mark.parametrize("name", sorted(READS))
+@pytest.mark.parametrize("name", _params(("none", "team", "tome", "vla_cache")))
 def test_lazy_statistics_equal_reading_the_device_at_every_layer(model, name: str, monkeypatch) -> None:
     """Run the batch of 3 twice: as built (host counts, device tensors converted at the end),
     and with every per-layer length read from the device on the spot while checking that each
@@ -161,7 +169,7 @@ def model6():
     return small_model(6)
 
 
-@pytest.mark.parametrize("name", sorted(READS))
+@pytest.mark.parametrize("name", _params(("none", "team", "tome")))
 def test_padding_to_buckets_changes_no_action_and_no_kept_set(model6, name: str) -> None:
     """Batch 3 and batch 1: the forward padded to the ladder (prompt and every shortened
     sequence) gives the unpadded forward's actions (rel. L2 <= 1e-6) and kept tokens."""
