@@ -145,9 +145,9 @@ def test_openvla_readout_guides_add_the_last_prompt_token(model, inputs, monkeyp
     seen: dict[str, list[int]] = {}
     real = team_module.rank_by_guidance
 
-    def spy(vis, guides, valid):
+    def spy(vis, guides, valid, **options):
         seen.setdefault(current, []).append(int(valid.sum()))
-        return real(vis, guides, valid)
+        return real(vis, guides, valid, **options)
 
     monkeypatch.setattr(team_module, "rank_by_guidance", spy)
     one = _single(inputs, 0)
