@@ -9,12 +9,14 @@ the free-CPU check sees what ``ray.available_resources()`` would say of a busy c
 from __future__ import annotations
 
 import socket
+import time
 from pathlib import Path
 
 import pytest
 
 from team_vla import cli
-from team_vla.eval.distributed import RayOptions, import_ray, worker_count
+from team_vla.eval import distributed
+from team_vla.eval.distributed import RayOptions, free_resources, import_ray, worker_count
 
 ray = import_ray(loopback=True)  # as `--ray` imports it (a local cluster of a later test listens on 127.0.0.1)
 
@@ -129,6 +131,7 @@ def test_no_free_cpus_for_the_workers_is_an_error_not_a_silent_wait(
     monkeypatch.setattr(ray, "shutdown", lambda: calls.append("shutdown"))
     monkeypatch.setattr(ray, "cluster_resources", lambda: {"CPU": 2.0})
     monkeypatch.setattr(ray, "available_resources", lambda: {"CPU": 0.5})  # other jobs hold 1.5 CPU
+    monkeypatch.setattr(distributed, "FREE_WAIT_S", 0.3)  # they keep holding it past the grace period
     assert cli.main(_eval(tmp_path, "--ray", "auto", "--workers", "2")) == cli.EXIT_USAGE
     line = _one_line_error(capfd)
     assert "--workers 2: no Ray worker can start now: one asks for 1 CPU and 0 GPU, the cluster has 0.5 of 2 CPU" in line
@@ -143,3 +146,26 @@ def test_worker_count_refuses_only_when_no_worker_fits_what_is_free() -> None:
         worker_count(RayOptions(cpus_per_worker=4), {"CPU": 8.0}, episodes=100, free=busy)
     with pytest.raises(ValueError, match="1 GPU, the cluster has 3 of 8 CPU and 0 of 1 GPU free"):
         worker_count(RayOptions(gpus_per_worker=1), {"CPU": 8.0, "GPU": 1.0}, episodes=100, free=busy)
+
+
+def test_resources_an_ended_run_still_holds_are_waited_for_not_refused() -> None:
+    """A rerun right after a Ctrl-C: the interrupted run's actor gives its CPU back to Ray's
+    resource view a moment after its process is gone; the driver waits for it."""
+
+    class ReleasingRay:
+        readings = [{"CPU": 0.0}, {"CPU": 0.0}, {"CPU": 2.0}]
+
+        def available_resources(self) -> dict[str, float]:
+            return self.readings.pop(0) if len(self.readings) > 1 else self.readings[0]
+
+    free = free_resources(ReleasingRay(), RayOptions(workers=1), wait_s=10)
+    assert free == {"CPU": 2.0}
+    assert worker_count(RayOptions(workers=1), {"CPU": 2.0}, episodes=1, free=free) == 1
+
+    class BusyRay:
+        def available_resources(self) -> dict[str, float]:
+            return {"CPU": 0.5, "GPU": 0.0}
+
+    t0 = time.monotonic()
+    assert free_resources(BusyRay(), RayOptions(workers=1), wait_s=0.3) == {"CPU": 0.5, "GPU": 0.0}
+    assert time.monotonic() - t0 < 5  # bounded: then worker_count says none fits

@@ -34,6 +34,7 @@ import os
 import re
 import socket
 import sys
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
@@ -50,6 +51,10 @@ MAX_WORKER_DEATHS = 3
 LOCAL_OBJECT_STORE_MB = 256
 #: seconds between two looks at Ctrl-C while waiting for workers
 POLL_S = 0.5
+#: How long the driver waits for one worker's resources to become free before it says none
+#: can start: an actor of a run that just ended (a Ctrl-C, the previous shard) gives its CPU
+#: back to Ray's resource view a moment after its process is gone.
+FREE_WAIT_S = 30.0
 
 
 class RayUnavailable(RuntimeError):
@@ -272,6 +277,27 @@ def worker_count(
     return max(1, min(n, episodes))
 
 
+def free_resources(ray: Any, options: RayOptions, wait_s: float | None = None) -> dict[str, float]:
+    """``ray.available_resources()`` once one worker fits in it, or as it is after ``wait_s``
+    (default :data:`FREE_WAIT_S`): the actors of a run that just ended give their resources
+    back a moment after their processes are gone, so one reading would refuse a rerun
+    started right after a Ctrl-C."""
+    wait_s = FREE_WAIT_S if wait_s is None else wait_s
+
+    def fits(free: dict[str, float]) -> bool:
+        cpus, gpus = float(free.get("CPU", 0.0)), float(free.get("GPU", 0.0))
+        return options.cpus_per_worker <= cpus and options.gpus_per_worker <= gpus
+
+    free = ray.available_resources()
+    if fits(free):
+        return free
+    end = time.monotonic() + wait_s
+    while not fits(free) and time.monotonic() < end:
+        time.sleep(POLL_S)
+        free = ray.available_resources()
+    return free
+
+
 @dataclass(eq=False)
 class _Slot:
     """One actor as the driver sees it."""
@@ -426,7 +452,7 @@ def run_eval_ray(
     ray = import_ray()
     say = log or (lambda msg: None)
     wanted = plan.episodes()
-    n = worker_count(options, ray.cluster_resources(), len(wanted), free=ray.available_resources())
+    n = worker_count(options, ray.cluster_resources(), len(wanted), free=free_resources(ray, options))
     if max_worker_deaths < 1:
         raise ValueError(f"max_worker_deaths must be >= 1, got {max_worker_deaths}")
     pool = _Pool(
