@@ -27,7 +27,7 @@ def test_methods_benchmark_tiny_writes_rows(tmp_path: Path, capsys) -> None:
     assert abs(rows["uniform_matched"]["flops_percent"] - target) < 0.5
     assert saved["matched"]["uniform"]["keep"] == rows["uniform_matched"]["visual_tokens_per_layer"][0]
     assert rows["tome_default"]["visual_tokens_per_layer"] == [512, 499, 486, 473]
-    assert rows["tome_default"]["options"] == {"r": 13, "prop_attn": True, "rope_theta": 10000.0}
+    assert rows["tome_default"]["options"] == {"r": 13, "prop_attn": True, "rope_theta": 10000.0, "order": "position"}
     for r in rows.values():
         assert r["speedup_backbone"] > 0 and r["own_percent_of_full_forward"] >= 0
     assert "visual tokens per layer" in capsys.readouterr().out
