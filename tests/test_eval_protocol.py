@@ -256,6 +256,7 @@ def test_a_signal_during_deferral_stops_at_the_next_checkpoint() -> None:
 
     from team_vla.eval import interrupts
 
+    before = signal.getsignal(signal.SIGINT)  # Python's default_int_handler, or SIG_IGN in a background job
     with interrupts.deferred_interrupts():
         os.kill(os.getpid(), signal.SIGINT)  # recorded, not raised
         assert interrupts.requested()
@@ -265,7 +266,7 @@ def test_a_signal_during_deferral_stops_at_the_next_checkpoint() -> None:
             os.kill(os.getpid(), signal.SIGTERM)  # a second signal raises at once
     assert not interrupts.requested()
     interrupts.checkpoint()  # outside: a no-op
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before  # the handler it found is back
 
 
 def test_rollout_stops_right_after_the_step_that_got_the_signal() -> None:

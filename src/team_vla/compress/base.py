@@ -124,8 +124,10 @@ class SequenceState:
         layout = self.layout
         if host is None:
             host = HostCounts.of(layout.roles, layout.readout, keep & layout.valid)
-        if host == layout.known_host():
-            return self  # nothing removed: keep the very same tensors (bit-identical path)
+        if host == layout.known_host() and not layout.padded and layout.bucket_width(layout.seq_len) == layout.seq_len:
+            # nothing removed and no padding to pack away (pi0's masked camera slots are
+            # padding inside the row): keep the very same tensors (bit-identical path)
+            return self
         index, valid = layout.pack_index(keep, host.lengths(), layout.bucket_width(max(host.lengths(), default=0)))
         return self.take(index, valid, host)
 

@@ -126,8 +126,10 @@ class TeamTracer(TeamCompressor):
         self._stage1, self._merge_trace = None, None
         self._grid_side = state.layout.grid
 
-    def stage1_masks(self, image_emb: Tensor, text_emb: Tensor, text_mask: Tensor, grid: int) -> Stage1Masks:
-        masks = super().stage1_masks(image_emb, text_emb, text_mask, grid)
+    def stage1_masks(
+        self, image_emb: Tensor, text_emb: Tensor, text_mask: Tensor, grid: int, validate: bool = True
+    ) -> Stage1Masks:
+        masks = super().stage1_masks(image_emb, text_emb, text_mask, grid, validate)
         self._stage1 = masks
         return masks
 
