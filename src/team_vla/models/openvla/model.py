@@ -41,7 +41,7 @@ from team_vla.models.openvla_oft.image import TOWER_NORMS, frames_from_pixel_val
 from team_vla.models.openvla_oft.model import ProcessorSlot, check_load_dtype, load_checked
 from team_vla.models.openvla_oft.projector import FusedProjector
 from team_vla.models.openvla_oft.recipe import random_model
-from team_vla.models.openvla_oft.sequence import PromptRow, split_prompts
+from team_vla.models.openvla_oft.sequence import PromptRow, checked_prompt_rows
 from team_vla.models.openvla_oft.stats import resolve_unnorm_key, synthetic_libero_stats, unnormalize_actions
 from team_vla.models.openvla_oft.vision import FusedVisionBackbone
 
@@ -192,18 +192,10 @@ class OpenVLA(ProcessorSlot, CompressorHost, nn.Module):
         if pixel_values.dim() != 4 or pixel_values.shape[0] != b:
             raise ValueError(f"pixel_values must be (B={b}, 6, H, W), got {tuple(pixel_values.shape)}")
         attention_mask = _official_short_mask(input_ids, attention_mask)
-        rows = split_prompts(input_ids, attention_mask, instruction_mask, cfg.text.bos_token_id)
-        unknown = [i for i, r in enumerate(rows) if not r.roles_known]
-        if unknown and self._compressor.needs_instruction_roles:
-            raise ValueError(
-                f"input_ids row(s) {unknown} are not the official prompt and no instruction_mask was given, but "
-                f"method {self._compressor.name!r} needs to know which tokens are the task text: pass "
-                "instruction_mask (B, T) bool, True on the task-text tokens (the processor returns it)"
-            )
-        for i, r in enumerate(rows):
-            bad = [t for t in r.ids if not 0 <= t < cfg.text.vocab_size]
-            if bad:
-                raise ValueError(f"input_ids row {i} holds ids outside [0, {cfg.text.vocab_size}): {bad[:5]}")
+        rows = checked_prompt_rows(
+            input_ids, attention_mask, instruction_mask, cfg.text.bos_token_id, cfg.text.vocab_size,
+            self._compressor.name if self._compressor.needs_instruction_roles else None,
+        )
         timing = CompressionStats()
         norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
         frames = frames_from_pixel_values(pixel_values.to(dev), norms) if self._compressor.needs_frames else None

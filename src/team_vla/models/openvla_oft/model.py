@@ -32,7 +32,7 @@ from team_vla.models.openvla_oft.heads import L1RegressionActionHead
 from team_vla.models.openvla_oft.image import TOWER_NORMS, frames_from_pixel_values
 from team_vla.models.openvla_oft.projector import FusedProjector, ProprioProjector
 from team_vla.models.openvla_oft.recipe import random_model
-from team_vla.models.openvla_oft.sequence import assemble_sequence, split_prompts
+from team_vla.models.openvla_oft.sequence import assemble_sequence, checked_prompt_rows
 from team_vla.models.openvla_oft.stats import (
     normalize_proprio,
     resolve_unnorm_key,
@@ -266,19 +266,11 @@ class OpenVLAOFT(ProcessorSlot, CompressorHost, nn.Module):
             proprio = proprio[None]
         if tuple(proprio.shape) != (b, cfg.proprio_dim):
             raise ValueError(f"proprio must have shape {(b, cfg.proprio_dim)}, got {tuple(proprio.shape)}")
-        rows = split_prompts(input_ids, attention_mask, instruction_mask, cfg.text.bos_token_id)
-        unknown = [i for i, r in enumerate(rows) if not r.roles_known]
-        if unknown and self._compressor.needs_instruction_roles:
-            raise ValueError(
-                f"input_ids row(s) {unknown} are not the official prompt 'In: What action should the robot take "
-                f"to {{task}}?\\nOut:' and no instruction_mask was given, but method {self._compressor.name!r} "
-                "needs to know which tokens are the task text: pass instruction_mask (B, T) bool, True on the "
-                "task-text tokens (OFTProcessor returns it)"
-            )
-        for i, r in enumerate(rows):
-            bad = [t for t in r.ids if not 0 <= t < cfg.text.vocab_size]
-            if bad:
-                raise ValueError(f"input_ids row {i} holds ids outside [0, {cfg.text.vocab_size}): {bad[:5]}")
+        rows = checked_prompt_rows(
+            input_ids, attention_mask, instruction_mask, cfg.text.bos_token_id, cfg.text.vocab_size,
+            self._compressor.name if self._compressor.needs_instruction_roles else None,
+            "the official prompt 'In: What action should the robot take to {task}?\\nOut:'",
+        )
         timing = CompressionStats()
         norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
         # only a method that compares frames reads them; recovered before any cast to bf16

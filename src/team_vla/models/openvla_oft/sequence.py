@@ -186,3 +186,30 @@ def assemble_sequence(
         [row_segments(r.roles, num_images, grid, num_readout) for r in rows], grid=grid, device=patches.device
     )
     return hidden, position_ids, layout
+
+
+def checked_prompt_rows(
+    input_ids: Tensor,
+    attention_mask: Tensor | None,
+    instruction_mask: Tensor | None,
+    bos_id: int,
+    vocab_size: int,
+    roles_needed_by: str | None,
+    prompt_name: str = "the official prompt",
+) -> list[PromptRow]:
+    """:func:`split_prompts` plus the checks both Prismatic families make before embedding:
+    a method that needs the task text's roles (``roles_needed_by``: its name, None when the
+    attached method does not) must get them, and every id must be in the vocabulary."""
+    rows = split_prompts(input_ids, attention_mask, instruction_mask, bos_id)
+    unknown = [i for i, r in enumerate(rows) if not r.roles_known]
+    if unknown and roles_needed_by is not None:
+        raise ValueError(
+            f"input_ids row(s) {unknown} are not {prompt_name} and no instruction_mask was given, but "
+            f"method {roles_needed_by!r} needs to know which tokens are the task text: pass "
+            "instruction_mask (B, T) bool, True on the task-text tokens (the processor returns it)"
+        )
+    for i, r in enumerate(rows):
+        bad = [t for t in r.ids if not 0 <= t < vocab_size]
+        if bad:
+            raise ValueError(f"input_ids row {i} holds ids outside [0, {vocab_size}): {bad[:5]}")
+    return rows
