@@ -145,6 +145,7 @@ def test_ablate_fills_every_row_and_resumes_without_recomputing(tmp_path: Path, 
     _check_png(Path(files["plot"]))
 
 
+@pytest.mark.slow  # times the ablation rows at a wide shape; CI's slow pass runs it
 def test_ablate_command_writes_its_files_with_latency(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     """The CLI on LIBERO's real task list and initial states (the physics replaced by OneQueryEnv)."""

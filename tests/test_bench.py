@@ -114,6 +114,7 @@ def test_interleaved_rounds_time_every_config_with_the_given_timer() -> None:
         harness.interleaved(model, {"paper": specs["paper"]}, 1, 0, None, None)
 
 
+@pytest.mark.slow  # the whole GPU script on the CPU; CI's slow pass runs it
 def test_gpu_bench_script_runs_its_code_path_on_cpu(tmp_path: Path) -> None:
     out = tmp_path / "gpu"
     env = {**os.environ, "DEVICE": "cpu", "CONFIG": "tiny", "REPEATS": "1", "WARMUP": "0", "METHODS": "fastv",

@@ -6,9 +6,12 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "methods_speedup.py"
 
 
+@pytest.mark.slow  # runs the benchmark script end to end; CI's slow pass runs it
 def test_methods_benchmark_tiny_writes_rows(tmp_path: Path, capsys) -> None:
     spec = importlib.util.spec_from_file_location("methods_speedup", SCRIPT)
     assert spec is not None and spec.loader is not None

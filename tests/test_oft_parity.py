@@ -94,6 +94,7 @@ def test_small_bfloat16_deviation(small_checkpoint: Path, golden_dir: Path) -> N
     assert rel_h < 5e-2
 
 
+@pytest.mark.slow  # real full-size towers: ~1 min on 2 cores; CI's slow pass runs it (README)
 def test_full_vision_parity(golden_dir: Path, write_golden_case, tmp_path: Path) -> None:
     """Real DINOv2-L/14-reg4 + SigLIP-So400m towers: float32 parity, bf16 report.
 

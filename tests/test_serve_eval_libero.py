@@ -92,6 +92,7 @@ def test_eval_against_a_served_model_equals_a_local_run(tmp_path: Path) -> None:
     assert 0 < served_row["kept_stage1_mean"] < 512 and served_row["latency_mean_ms"] > 0
 
 
+@pytest.mark.slow  # two real LIBERO episodes (served + local); CI's slow pass runs it
 def test_specprune_served_takes_every_steps_frames_and_equals_a_local_run(tmp_path: Path) -> None:
     """SpecPrune compares a query with an env-step frame 1-5 steps back: the served eval posts
     every executed step's frames to /observe, so the second query prunes as a local run does."""
