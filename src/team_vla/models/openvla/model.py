@@ -38,7 +38,7 @@ from team_vla.models.openvla_oft import checkpoint as ckpt
 from team_vla.models.openvla_oft.backbone import LayerKV, LlamaBackbone
 from team_vla.models.openvla_oft.config import PROMPT_END_TOKEN
 from team_vla.models.openvla_oft.image import TOWER_NORMS, frames_from_pixel_values
-from team_vla.models.openvla_oft.model import ProcessorSlot, check_load_dtype, load_checked
+from team_vla.models.openvla_oft.model import PrismaticProperties, ProcessorSlot, check_load_dtype, load_checked
 from team_vla.models.openvla_oft.projector import FusedProjector
 from team_vla.models.openvla_oft.recipe import random_model
 from team_vla.models.openvla_oft.sequence import PromptRow, checked_prompt_rows
@@ -75,7 +75,7 @@ class CausalLanguageModel(nn.Module):
         self.lm_head = nn.Linear(config.text.hidden_size, config.text.vocab_size, bias=False)
 
 
-class OpenVLA(ProcessorSlot, CompressorHost, nn.Module):
+class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
     """The clean-room original OpenVLA policy."""
 
     passes_frames = True  # the forward recovers the 0-255 frames from its pixel values
@@ -95,18 +95,6 @@ class OpenVLA(ProcessorSlot, CompressorHost, nn.Module):
         self.default_unnorm_key: str | None = None
 
     # ------------------------------------------------------------------ properties
-    @property
-    def num_backbone_layers(self) -> int:
-        return self.config.text.num_hidden_layers
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.language_model.model.embed_tokens.weight.dtype
-
-    @property
-    def device(self) -> torch.device:
-        return self.language_model.model.embed_tokens.weight.device
-
     def team_preset(self, name: str, **overrides: Any) -> TeamConfig:
         """The paper's preset ``name`` transferred to the original OpenVLA (not tuned on it):
         u, k and tau as published; M scaled to this model's one view (the paper's M is of

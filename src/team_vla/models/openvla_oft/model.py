@@ -41,7 +41,7 @@ from team_vla.models.openvla_oft.stats import (
 )
 from team_vla.models.openvla_oft.vision import FusedVisionBackbone
 
-__all__ = ["OFTOutput", "OpenVLAOFT", "ProcessorSlot", "check_load_dtype", "load_checked", "model_names_shapes"]
+__all__ = ["OFTOutput", "OpenVLAOFT", "PrismaticProperties", "ProcessorSlot", "check_load_dtype", "load_checked", "model_names_shapes"]
 
 
 @dataclass
@@ -64,6 +64,26 @@ class LanguageModel(nn.Module):
     def __init__(self, config: OFTConfig) -> None:
         super().__init__()
         self.model = LlamaBackbone(config.text)
+
+
+class PrismaticProperties:
+    """What both Prismatic families (OFT, OpenVLA) read off their Llama backbone."""
+
+    config: OFTConfig
+    language_model: nn.Module
+
+    @property
+    def num_backbone_layers(self) -> int:
+        """Decoder layers (what ``Compressor.check_model`` and ``team_vla.compress`` check)."""
+        return self.config.text.num_hidden_layers
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.language_model.model.embed_tokens.weight.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.language_model.model.embed_tokens.weight.device
 
 
 class ProcessorSlot:
@@ -153,7 +173,7 @@ def load_checked(
     return model
 
 
-class OpenVLAOFT(ProcessorSlot, CompressorHost, nn.Module):
+class OpenVLAOFT(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
     """The clean-room OpenVLA-OFT policy."""
 
     passes_frames = True  # the forward recovers the 0-255 frames from its pixel values
@@ -174,19 +194,6 @@ class OpenVLAOFT(ProcessorSlot, CompressorHost, nn.Module):
         self.default_unnorm_key: str | None = None
 
     # ------------------------------------------------------------------ properties
-    @property
-    def num_backbone_layers(self) -> int:
-        """Decoder layers (what ``Compressor.check_model`` and ``team_vla.compress`` check)."""
-        return self.config.text.num_hidden_layers
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.language_model.model.embed_tokens.weight.dtype
-
-    @property
-    def device(self) -> torch.device:
-        return self.language_model.model.embed_tokens.weight.device
-
     # ------------------------------------------------------------------ construction
     @classmethod
     def random(
