@@ -186,7 +186,7 @@ def eval_here(args: argparse.Namespace, plan: Any) -> Any:
     import team_vla
     from team_vla.eval.interrupts import deferred_interrupts
     from team_vla.eval.libero_env import list_tasks
-    from team_vla.eval.policy import build_policy
+    from team_vla.eval.policy import build_policy, prismatic_family
     from team_vla.eval.runner import run_eval
     from team_vla.eval.store import ResultStore
 
@@ -221,7 +221,7 @@ def eval_here(args: argparse.Namespace, plan: Any) -> Any:
             )
         else:
             policy = build_policy(
-                family=openvla_family(args),
+                family=prismatic_family(args.model, args.random_model),
                 suite=plan.suite,
                 checkpoint=args.checkpoint,
                 random_model=args.random_model,
@@ -246,11 +246,6 @@ def eval_here(args: argparse.Namespace, plan: Any) -> Any:
             )
     finally:
         store.close()
-
-
-def openvla_family(args: argparse.Namespace) -> str:
-    """'openvla' for the original OpenVLA (``--model openvla`` or ``--random-model openvla-tiny``), else 'oft'."""
-    return "openvla" if args.model == "openvla" or args.random_model == "openvla-tiny" else "oft"
 
 
 def eval_summary(suite: str, outcome: Any, db: Any) -> str:

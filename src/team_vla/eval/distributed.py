@@ -741,10 +741,11 @@ def policy_factory(args: argparse.Namespace, suite: str) -> Callable[[], Any] | 
             options=args.options, device=args.device, dtype=args.dtype, tokenizer=args.tokenizer,
             pi0_options=getattr(args, "pi0_options", None),
         )
-    from team_vla.eval.policy import build_policy
+    from team_vla.eval.policy import build_policy, prismatic_family
 
     return functools.partial(
-        build_policy, suite=suite, checkpoint=args.checkpoint, random_model=args.random_model, method=args.method,
+        build_policy, family=prismatic_family(args.model, args.random_model), suite=suite,
+        checkpoint=args.checkpoint, random_model=args.random_model, method=args.method,
         preset=args.preset, options=args.options, device=args.device, dtype=args.dtype, unnorm_key=args.unnorm_key,
     )
 

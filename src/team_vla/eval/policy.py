@@ -34,6 +34,12 @@ RANDOM_MODELS = ("tiny",)
 RANDOM_OPENVLA_MODELS = ("openvla-tiny",)
 
 
+def prismatic_family(model: str | None, random_model: str | None) -> str:
+    """The :func:`build_policy` family a command line names: ``"openvla"`` for ``--model
+    openvla`` or an original OpenVLA random model, else ``"oft"`` (eval, its Ray workers, serve)."""
+    return "openvla" if model == "openvla" or random_model in RANDOM_OPENVLA_MODELS else "oft"
+
+
 @dataclass(frozen=True)
 class QueryResult:
     """One policy query: the raw action chunk and what it cost."""

@@ -1,4 +1,5 @@
-"""The FastAPI app: ``POST /act`` (official wire format), ``POST /observe`` (an executed env
+"""The FastAPI app: ``POST /act`` (the official wire format of the served family: OpenVLA-OFT's
+or the original OpenVLA's ``deploy.py``), ``POST /observe`` (an executed env
 step's frames, for a method that keeps a per-step buffer: SpecPrune-VLA), ``GET /health``,
 ``GET /info``.
 
@@ -34,7 +35,7 @@ from starlette.requests import ClientDisconnect
 from team_vla.serve.engine import Answer, Batcher, DeadlineExceeded, ModelError, QueueFull
 from team_vla.serve.prepare import Prepared, Preparer
 from team_vla.serve.limits import DEFAULT_BODY_TIMEOUT_S, DEFAULT_MAX_BODY, DEFAULT_WORKERS
-from team_vla.serve.wire import RequestError, encode_chunk
+from team_vla.serve.wire import RequestError
 
 log = logging.getLogger("team_vla.serve")
 
@@ -221,8 +222,7 @@ def create_app(
         if isinstance(done, Response):
             return done
         prepared, answer = done
-        req = prepared.request
-        content = encode_chunk(answer.actions, double_encoded=req.double_encoded, key=req.array_key)
+        content = preparer.encode_answer(prepared.request, answer.actions)
         return JSONResponse(content, headers={STATS_HEADER: stats_header(answer)})
 
     @app.post("/observe")

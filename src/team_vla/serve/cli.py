@@ -16,14 +16,23 @@ MAX_WORKERS = 64
 def register(sub: Any) -> None:
     p = sub.add_parser(
         "serve",
-        help="serve a policy over HTTP (POST /act, wire-compatible with OpenVLA-OFT's deploy.py), batching requests",
+        help="serve a policy over HTTP (POST /act, wire-compatible with OpenVLA-OFT's deploy.py, or with OpenVLA's "
+        "with --model openvla), batching requests",
         description="Serve a policy over HTTP: POST /act takes the official OpenVLA-OFT payload (json-numpy or "
-        "double-encoded) and answers the action chunk; GET /health, GET /info. Binds 127.0.0.1 by default. "
+        "double-encoded) and answers the action chunk, or with --model openvla the official OpenVLA payload "
+        "(image, instruction, unnorm_key) answered with one action; GET /health, GET /info. Binds 127.0.0.1 by default. "
         "SIGTERM answers the requests in flight (for at most --drain-s), then exits; a second signal exits at once.",
     )
     model = p.add_mutually_exclusive_group(required=True)
-    model.add_argument("--checkpoint", metavar="DIR", help="folder of an OpenVLA-OFT LIBERO checkpoint (read-only)")
-    model.add_argument("--random-model", metavar="NAME", help="random weights, no files needed: 'tiny'")
+    model.add_argument("--checkpoint", metavar="DIR",
+                       help="folder of an OpenVLA-OFT LIBERO checkpoint, or of an original OpenVLA one with "
+                       "--model openvla (read-only)")
+    model.add_argument("--random-model", metavar="NAME",
+                       help="random weights, no files needed: 'tiny' (OFT), 'openvla-tiny' (original OpenVLA)")
+    p.add_argument("--model", default="oft", choices=("oft", "openvla"),
+                   help="model family: 'oft' (default: OpenVLA-OFT's deploy.py payload, an action chunk), 'openvla' "
+                   "(the original OpenVLA: the payload of its official deploy.py, {image, instruction, unnorm_key}, "
+                   "answered with one action; docs/serve.md)")
     p.add_argument("--method", default="team",
                    help="compression method: 'team' (default), 'none', or any of team_vla.methods.available()")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
@@ -81,15 +90,18 @@ def register(sub: Any) -> None:
 def validate_serve_args(args: argparse.Namespace) -> Any:
     """Check everything cheap before a model is loaded; returns the ServeOptions."""
     from team_vla.cli.common import CliError, check_device, check_method_args
-    from team_vla.eval.policy import RANDOM_MODELS
+    from team_vla.eval.policy import RANDOM_MODELS, RANDOM_OPENVLA_MODELS, prismatic_family
     from team_vla.eval.protocol import SUITES
     from team_vla.serve.server import ServeOptions, read_token
 
     if args.suite not in SUITES:
         raise CliError(f"--suite {args.suite!r}: unknown suite; expected one of {', '.join(SUITES)}")
     options = check_method_args(args)
-    if args.random_model is not None and args.random_model not in RANDOM_MODELS:
-        raise CliError(f"--random-model {args.random_model!r}: expected one of {', '.join(RANDOM_MODELS)}")
+    family = prismatic_family(args.model, args.random_model)
+    randoms = RANDOM_OPENVLA_MODELS if family == "openvla" else RANDOM_MODELS
+    if args.random_model is not None and args.random_model not in randoms:
+        raise CliError(f"--random-model {args.random_model!r}: expected one of {', '.join(randoms)} with "
+                       f"--model {family}")
     if args.checkpoint is not None:
         from pathlib import Path
 
@@ -129,7 +141,7 @@ def validate_serve_args(args: argparse.Namespace) -> Any:
     check_device(args.device)
     token = read_token(args.token_file, warn=_warn) if args.token_file is not None else None
     return ServeOptions(
-        checkpoint=args.checkpoint, random_model=args.random_model, method=args.method, preset=args.preset,
+        checkpoint=args.checkpoint, random_model=args.random_model, family=family, method=args.method, preset=args.preset,
         options=options, suite=args.suite, device=args.device, dtype=args.dtype, unnorm_key=args.unnorm_key, host=args.host,
         port=args.port, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, token=token,
         max_body=int(args.max_body_mb * 2**20), image_mode=args.image_mode, max_prompt_tokens=args.max_prompt_tokens,

@@ -209,6 +209,9 @@ def remote_policy(url: str, *, suite: str, unnorm_key: str | None = None, token:
     get_suite(suite)  # ValueError naming the suites
     client = PolicyClient(url, token=token)
     info = client.info()
+    if info.get("family", "oft") != "oft":
+        raise ValueError(f"the server at {url} serves the {info['family']!r} family (its own payload, one action per "
+                         "query); eval --server drives OpenVLA-OFT servers only: run eval --model openvla here instead")
     keys = list(info.get("unnorm_keys") or [])
     try:
         default: str | None = suite_key(keys, suite)

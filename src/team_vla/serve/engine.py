@@ -258,6 +258,7 @@ class Engine:
         inputs = self.model.processor.encode_text([r.instruction for r in requests])
         inputs["pixel_values"] = torch.stack([p.pixel_values for p in items])
         actions = self.model.predict_from_inputs(inputs, np.stack([r.state for r in requests]), key)
+        actions = actions.reshape(len(requests), -1, actions.shape[-1])  # one action (OpenVLA): a chunk of 1
         forward_ms = (time.perf_counter() - t0) * 1e3
         execute = observe_chunks(compressors, actions, shared)
         answers = []

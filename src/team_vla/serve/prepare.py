@@ -14,6 +14,12 @@ Image modes (``image_mode`` per request, ``--image-mode`` for the default):
 * ``raw``: the frame as the LIBERO env renders it; the whole LIBERO pipeline runs (rotate,
   JPEG, resize, crop), exactly as ``OpenVLAOFT.predict_action`` takes frames. A frame that is
   already 224 x 224 is refused (that is a prepared frame: it would be rotated twice).
+
+The original OpenVLA (``team-vla serve --model openvla``) takes its own payload
+(:mod:`team_vla.serve.openvla_wire`: ``image``, ``instruction``, ``unnorm_key``) and answers one
+action; its ``prepared`` mode is what its official ``deploy.py`` server does: the client's
+frame of any size through the HF processor alone (resize to 224 unless already so,
+normalise); ``raw`` is the LIBERO eval's pipeline, as ``OpenVLA.predict_action`` by default.
 """
 
 from __future__ import annotations
@@ -23,8 +29,10 @@ from typing import Any
 
 import torch
 
+from team_vla.models.openvla.config import OpenVLAConfig
 from team_vla.serve.limits import DEFAULT_IMAGE_MODE, DEFAULT_MAX_PROMPT_TOKENS
-from team_vla.serve.wire import IMAGE_KEYS, IMAGE_MODES, ActRequest, RequestError, parse_request
+from team_vla.serve.openvla_wire import IMAGE_KEY, OFFICIAL_KEYS, encode_action, parse_openvla_request
+from team_vla.serve.wire import IMAGE_KEYS, IMAGE_MODES, ActRequest, RequestError, encode_chunk, parse_request
 
 _PATCH = 14  # both towers' patch size
 
@@ -39,11 +47,20 @@ class Prepared:
     image_mode: str
 
 
+def model_family(model: Any) -> str:
+    """``"openvla"`` for the original OpenVLA (its payload, one action), else ``"oft"``."""
+    return "openvla" if isinstance(model.config, OpenVLAConfig) else "oft"
+
+
 def prompt_token_room(config: Any) -> int:
     """Prompt tokens (after BOS) that fit the model's positions beside the visual, proprio,
-    action and stop tokens."""
+    action and stop tokens (OFT), or beside the visual tokens and the decode steps (OpenVLA)."""
     side = int(config.image_sizes[0]) // _PATCH
-    fixed = 1 + int(config.num_images) * side * side + 1 + int(config.num_readout) + 1
+    visual = int(config.num_images) * side * side
+    if isinstance(config, OpenVLAConfig):  # the first action token reads the prompt's last position
+        fixed = 1 + visual + int(config.action_dim) - 1
+    else:
+        fixed = 1 + visual + 1 + int(config.num_readout) + 1
     return int(config.text.max_position_embeddings) - fixed
 
 
@@ -58,43 +75,67 @@ class Preparer:
         if not 1 <= max_prompt_tokens <= room:
             raise ValueError(f"max_prompt_tokens must be in 1..{room} (the model's positions), got {max_prompt_tokens}")
         self.processor = model.processor
+        self.family = model_family(model)
         self.num_images = int(model.config.num_images)
-        self.proprio_dim = int(model.config.proprio_dim)
+        self.proprio_dim = 0 if self.family == "openvla" else int(model.config.proprio_dim)
         self.image_size = int(self.processor.image_size)
         self.image_mode = image_mode
         self.max_prompt_tokens = max_prompt_tokens
 
     def describe(self) -> dict[str, Any]:
         """What ``/info`` says about the inputs taken."""
-        return {
-            "image_mode": self.image_mode,
-            "image_modes": {
+        s = self.image_size
+        if self.family == "openvla":
+            modes = {
+                "prepared": f"the official OpenVLA server's: the client's frame of any size (grey, RGB or RGBA) "
+                            f"through the processor alone (resized to {s} x {s} unless already so, normalised)",
+                "raw": f"frames as the LIBERO env renders them (not {s} x {s}); the server runs the LIBERO eval's "
+                       "pipeline (rotate, JPEG round trip, resize, 90 % centre crop)",
+            }
+            keys = [IMAGE_KEY]
+            payload = {"keys": list(OFFICIAL_KEYS), "answer": "the un-normalised action: one json-numpy array "
+                       "(a JSON string of it for a double-encoded request)"}
+        else:
+            modes = {
                 "prepared": f"the official client's frames: rotated 180 degrees, JPEG round trip, resized to "
-                            f"{self.image_size} x {self.image_size}; the server centre-crops and normalises",
-                "raw": f"frames as the LIBERO env renders them (not {self.image_size} x {self.image_size}); the "
-                       "server runs the whole LIBERO pipeline",
-            },
-            "image_keys": list(IMAGE_KEYS[: self.num_images]),
-            "image_size": self.image_size,
-            "max_prompt_tokens": self.max_prompt_tokens,
-        }
+                            f"{s} x {s}; the server centre-crops and normalises",
+                "raw": f"frames as the LIBERO env renders them (not {s} x {s}); the server runs the whole LIBERO "
+                       "pipeline",
+            }
+            keys = list(IMAGE_KEYS[: self.num_images])
+            payload = {"keys": [*keys, "state", "instruction"], "answer": "the action chunk: a list of json-numpy "
+                       "arrays (a JSON string of it for a double-encoded request)"}
+        return {"family": self.family, "payload": payload, "image_mode": self.image_mode, "image_modes": modes,
+                "image_keys": keys, "image_size": s, "max_prompt_tokens": self.max_prompt_tokens}
 
     def __call__(self, body: bytes) -> Prepared:
-        req = parse_request(body, num_images=self.num_images, proprio_dim=self.proprio_dim)
+        openvla = self.family == "openvla"
+        if openvla:
+            req = parse_openvla_request(body)
+        else:
+            req = parse_request(body, num_images=self.num_images, proprio_dim=self.proprio_dim)
         mode = req.image_mode or self.image_mode
         self._check_sizes(req, mode)
         tokens = len(self.processor.tokenize(req.instruction).input_ids) - 1  # BOS aside
         if tokens > self.max_prompt_tokens:
             raise RequestError("instruction", f"the prompt makes {tokens} tokens; this server takes at most "
                                               f"{self.max_prompt_tokens} (--max-prompt-tokens)")
-        pixels = self.processor.encode_images([list(req.images)], prepared=mode == "prepared")[0]
+        pipeline = "libero" if mode == "raw" else ("processor" if openvla else "prepared")
+        pixels = self.processor.encode_images([list(req.images)], pipeline=pipeline)[0]
         return Prepared(req, pixels, tokens, mode)
+
+    def encode_answer(self, request: ActRequest, actions: Any) -> Any:
+        """The JSON an answered request gets, in its family's and its client's encoding."""
+        if self.family == "openvla":
+            return encode_action(actions[0], double_encoded=request.double_encoded, key=request.array_key)
+        return encode_chunk(actions, double_encoded=request.double_encoded, key=request.array_key)
 
     def _check_sizes(self, req: ActRequest, mode: str) -> None:
         s = self.image_size
-        for key, frame in zip(IMAGE_KEYS, req.images):
+        keys = (IMAGE_KEY,) if self.family == "openvla" else IMAGE_KEYS
+        for key, frame in zip(keys, req.images):
             square = frame.shape[:2] == (s, s)
-            if mode == "prepared" and not square:
+            if mode == "prepared" and not square and self.family == "oft":
                 raise RequestError(key, f"shape {tuple(frame.shape)}: image_mode 'prepared' (the official client's "
                                         f"frames, rotated and resized) takes {s} x {s} x 3; for frames as the env "
                                         "renders them send \"image_mode\": \"raw\"")

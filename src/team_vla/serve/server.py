@@ -48,6 +48,7 @@ class ServeOptions:
 
     checkpoint: str | None = None
     random_model: str | None = None
+    family: str = "oft"  # "openvla": the original OpenVLA, its own payload (team_vla.serve.openvla_wire)
     method: str = "team"
     preset: str | None = None
     options: dict[str, Any] = field(default_factory=dict)  # the method's options (registry names)
@@ -79,6 +80,7 @@ def load_policy(opts: ServeOptions) -> Any:
     from team_vla.eval.policy import build_policy
 
     return build_policy(
+        family=opts.family,
         suite=opts.suite,
         checkpoint=opts.checkpoint,
         random_model=opts.random_model,
@@ -93,10 +95,13 @@ def load_policy(opts: ServeOptions) -> Any:
 def server_info(policy: Any, engine: Any, opts: ServeOptions) -> dict[str, Any]:
     """What ``GET /info`` reports (and what a remote eval stores as the policy's identity)."""
     import team_vla
+    from team_vla.serve.prepare import model_family
 
     cfg = policy.model.config
+    family = model_family(policy.model)
     return {
         "name": "team-vla",
+        "family": family,
         "version": team_vla.__version__,
         "model_id": policy.info.model_id,
         "method": policy.info.method,
@@ -107,7 +112,7 @@ def server_info(policy: Any, engine: Any, opts: ServeOptions) -> dict[str, Any]:
         "unnorm_keys": engine.unnorm_keys,
         "default_unnorm_key": engine.default_unnorm_key,
         "num_images": int(cfg.num_images),
-        "proprio_dim": int(cfg.proprio_dim),
+        "proprio_dim": 0 if family == "openvla" else int(cfg.proprio_dim),
         "chunk": int(cfg.chunk),
         "action_dim": int(cfg.action_dim),
         "max_batch": opts.max_batch,

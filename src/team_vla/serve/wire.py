@@ -168,7 +168,9 @@ class ActRequest:
     observe: bool = False  # ``POST /observe``: an executed env step's frames, no action wanted
 
 
-def _image(value: Any, field: str) -> np.ndarray:
+def image_pixels(value: Any, field: str) -> np.ndarray:
+    """A uint8 array from an encoded array or nested lists of 0..255 (any number of axes:
+    each payload checks its own layout), each side at most :data:`MAX_SIDE`."""
     if value is None:
         raise RequestError(field, "missing (a uint8 H x W x 3 camera frame)")
     if isinstance(value, np.ndarray):
@@ -185,10 +187,15 @@ def _image(value: Any, field: str) -> np.ndarray:
         arr = arr.astype(np.uint8)
     else:
         raise RequestError(field, f"expected an encoded uint8 array or nested lists, got {type(value).__name__}")
+    if arr.ndim >= 2 and not (1 <= arr.shape[0] <= MAX_SIDE and 1 <= arr.shape[1] <= MAX_SIDE):
+        raise RequestError(field, f"height and width must be in 1..{MAX_SIDE}, got {tuple(arr.shape)}")
+    return arr
+
+
+def _image(value: Any, field: str) -> np.ndarray:
+    arr = image_pixels(value, field)
     if arr.ndim != 3 or arr.shape[2] != 3:
         raise RequestError(field, f"shape must be (H, W, 3), got {tuple(arr.shape)}")
-    if not (1 <= arr.shape[0] <= MAX_SIDE and 1 <= arr.shape[1] <= MAX_SIDE):
-        raise RequestError(field, f"height and width must be in 1..{MAX_SIDE}, got {tuple(arr.shape)}")
     return arr
 
 
@@ -230,8 +237,9 @@ def _check_list_body(body: bytes) -> None:
                                    f"{MAX_LIST_BODY} bytes; send the arrays json-numpy encoded", status=413)
 
 
-def parse_request(body: bytes, *, num_images: int, proprio_dim: int) -> ActRequest:
-    """Parse and validate one ``/act`` body (either encoding). Raises :class:`RequestError`."""
+def load_payload(body: bytes) -> tuple[dict[str, Any], bool]:
+    """The JSON object a body carries (unwrapped when double-encoded) and whether it was.
+    Raises :class:`RequestError` (400 for what is not JSON, 422 for a wrong envelope)."""
     _check_list_body(body)
     try:
         payload = _loads(body)
@@ -260,19 +268,38 @@ def parse_request(body: bytes, *, num_images: int, proprio_dim: int) -> ActReque
             raise RequestError(ENCODED_KEY, f"expected a JSON object inside, got {type(payload).__name__}")
     for key in payload:
         _text(key, "body")
-    _check_layout(payload, num_images, proprio_dim)
+    return payload, double
+
+
+def decode_payload(payload: dict[str, Any]) -> tuple[dict[str, Any], str | None]:
+    """:func:`decode_arrays` on a whole payload (a 400 when nested too deeply)."""
     try:
-        payload, array_key = decode_arrays(payload)
+        return decode_arrays(payload)
     except RecursionError as e:
         raise RequestError("body", "JSON nested too deeply", status=400) from e
-    images = tuple(_image(payload.get(k), k) for k in IMAGE_KEYS[:num_images])
+
+
+def read_instruction(payload: dict[str, Any]) -> str:
     instruction = payload.get("instruction")
     if not isinstance(instruction, str) or not instruction.strip():
         got = "missing" if instruction is None else f"got {type(instruction).__name__} {instruction!r}"[:80]
         raise RequestError("instruction", f"expected a non-empty task text (str); {got}")
     if len(_text(instruction, "instruction")) > MAX_INSTRUCTION:
         raise RequestError("instruction", f"at most {MAX_INSTRUCTION} characters, got {len(instruction)}")
-    state = _state(payload.get("state"), proprio_dim)
+    return instruction
+
+
+@dataclass(frozen=True)
+class Extensions:
+    """The keys of ours beside an official payload (:data:`EXTENSION_KEYS`), checked."""
+
+    episode: str | None
+    reset: bool
+    unnorm_key: str | None
+    image_mode: str | None
+
+
+def read_extensions(payload: dict[str, Any]) -> Extensions:
     episode = payload.get("episode")
     if episode is not None:
         if isinstance(episode, _LongInt):
@@ -293,7 +320,20 @@ def parse_request(body: bytes, *, num_images: int, proprio_dim: int) -> ActReque
     image_mode = payload.get("image_mode")
     if image_mode is not None and image_mode not in IMAGE_MODES:
         raise RequestError("image_mode", f"expected one of {list(IMAGE_MODES)}, got {image_mode!r}"[:160])
-    return ActRequest(images, state, instruction, episode, reset, unnorm_key, double, array_key or NUMPY_KEY, image_mode)
+    return Extensions(episode, reset, unnorm_key, image_mode)
+
+
+def parse_request(body: bytes, *, num_images: int, proprio_dim: int) -> ActRequest:
+    """Parse and validate one ``/act`` body (either encoding). Raises :class:`RequestError`."""
+    payload, double = load_payload(body)
+    _check_layout(payload, num_images, proprio_dim)
+    payload, array_key = decode_payload(payload)
+    images = tuple(_image(payload.get(k), k) for k in IMAGE_KEYS[:num_images])
+    instruction = read_instruction(payload)
+    state = _state(payload.get("state"), proprio_dim)
+    ext = read_extensions(payload)
+    return ActRequest(images, state, instruction, ext.episode, ext.reset, ext.unnorm_key, double,
+                      array_key or NUMPY_KEY, ext.image_mode)
 
 
 # ---------------------------------------------------------------------- requests (client side)
@@ -336,7 +376,8 @@ def encode_chunk(chunk: np.ndarray, *, double_encoded: bool, key: str = NUMPY_KE
 
 
 def decode_chunk(value: Any) -> np.ndarray:
-    """The chunk from an ``/act`` answer (either encoding) as a float64 (K, action_dim) array."""
+    """The chunk from an ``/act`` answer (either encoding) as a float64 (K, action_dim) array
+    (an original OpenVLA server's one action: (action_dim,))."""
     if isinstance(value, str):
         value = json.loads(value)
     rows, _ = decode_arrays(value, "response")

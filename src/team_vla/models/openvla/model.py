@@ -246,16 +246,23 @@ class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
 
     # ------------------------------------------------------------------ high-level entry
     def predict_action(
-        self, image: np.ndarray | Sequence[np.ndarray], instruction: str | Sequence[str], unnorm_key: str | None = None
+        self,
+        image: np.ndarray | Sequence[np.ndarray],
+        instruction: str | Sequence[str],
+        unnorm_key: str | None = None,
+        pipeline: str = "libero",
     ) -> np.ndarray:
-        """Un-normalised action(s) from raw agent-view frame(s) and task text.
+        """Un-normalised action(s) from agent-view frame(s) and task text.
 
         Args:
-            image: one uint8 H x W x 3 frame as the environment renders it (the processor
-                rotates, JPEG round-trips, resizes and centre-crops it as the official eval);
-                or a list of frames, one per sample.
+            image: one uint8 H x W x 3 frame, or a list of frames, one per sample.
             instruction: the task text, or one per sample.
             unnorm_key: dataset statistics key (default: the loader's key or the only one).
+            pipeline: ``"libero"`` (default): frames as the environment renders them; the
+                processor rotates, JPEG round-trips, resizes and centre-crops them as the
+                official eval. ``"processor"``: the HF processor alone (resize to 224 unless
+                already so, normalise), what the official ``deploy.py`` server does to a
+                client's frame.
 
         Returns:
             float64 ``(action_dim,)``, or ``(B, action_dim)`` for a batch.
@@ -266,12 +273,24 @@ class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
         texts = [instruction] if single else list(instruction)  # type: ignore[list-item]
         if len(frames) != len(texts):
             raise ValueError(f"image has {len(frames)} samples but instruction has {len(texts)}")
-        proc = self.processor([[f] for f in frames], texts)
-        out = self.forward_tokens(
-            proc["input_ids"], proc["pixel_values"], proc.get("attention_mask"), proc.get("instruction_mask")
-        )
-        actions = self.unnormalize_actions(out.normalized_actions, key)
+        inputs = self.processor.encode_text(texts)
+        inputs["pixel_values"] = self.processor.encode_images([[f] for f in frames], pipeline=pipeline)
+        actions = self.predict_from_inputs(inputs, unnorm_key=key)
         return actions[0] if single else actions
+
+    def predict_from_inputs(
+        self, inputs: dict[str, Tensor], proprio: np.ndarray | None = None, unnorm_key: str | None = None
+    ) -> np.ndarray:
+        """(B, action_dim) un-normalised actions from the processor's outputs: the second half of
+        :meth:`predict_action`, for callers that run the processor themselves (the server).
+        ``proprio`` must be None or hold 0 numbers per sample: the original OpenVLA takes none."""
+        if proprio is not None and np.asarray(proprio).size:
+            raise ValueError(f"the original OpenVLA takes no robot state, got proprio of shape {np.asarray(proprio).shape}")
+        key = self.resolve_unnorm_key(unnorm_key)
+        out = self.forward_tokens(
+            inputs["input_ids"], inputs["pixel_values"], inputs.get("attention_mask"), inputs.get("instruction_mask")
+        )
+        return self.unnormalize_actions(out.normalized_actions, key)
 
 
 def _official_short_mask(input_ids: Tensor, attention_mask: Tensor | None) -> Tensor | None:

@@ -43,6 +43,7 @@ __all__ = [
     "libero_pipeline",
     "official_client_frame",
     "official_server_frame",
+    "processor_frame",
     "frames_from_pixel_values",
 ]
 
@@ -259,7 +260,8 @@ def normalize_for_towers(
     ``norms`` holds (mean, std) per tower (a checkpoint's ``preprocessor_config.json``).
     """
     frame = check_frame(frame, size=size)
-    x = torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1).to(torch.float32).div(255.0)
+    # a decoded request's frame may be read-only (np.frombuffer): torch needs a writable array
+    x = torch.from_numpy(np.require(frame, requirements=["C", "W"])).permute(2, 0, 1).to(torch.float32).div(255.0)
     outs = []
     for mean, std in norms:
         m = torch.tensor(mean, dtype=torch.float32).view(3, 1, 1)
@@ -282,6 +284,20 @@ def official_server_frame(prepared: np.ndarray, size: int = IMAGE_SIZE, center_c
     another size; we refuse those instead, see ``team-vla serve``'s image modes)."""
     frame = check_frame(prepared, name=name, size=size)
     return center_crop_resize(frame, CROP_AREA, size) if center_crop else frame
+
+
+def processor_frame(frame: np.ndarray, size: int = IMAGE_SIZE) -> np.ndarray:
+    """What the HF ``PrismaticImageProcessor`` does to an RGB image before normalising: resize
+    to ``size`` x ``size`` (torchvision's ``Resize`` on a PIL image: PIL's bicubic, which
+    antialiases; the released ``preprocessor_config.json`` says bicubic, antialias) unless it
+    already has that size (torchvision then returns it unchanged), then its centre crop of
+    ``size`` (crop_pct 1.0: a no-op after the resize). This is all the official OpenVLA
+    ``deploy.py`` server does to a client's frame: no rotation, no JPEG, no 90 % crop."""
+    frame = check_frame(frame)
+    size = _check_size(size)
+    if frame.shape[:2] == (size, size):
+        return frame
+    return np.asarray(Image.fromarray(frame).resize((size, size), Image.BICUBIC), dtype=np.uint8)
 
 
 def libero_pipeline(raw_env_frame: np.ndarray, size: int = IMAGE_SIZE, center_crop: bool = True) -> np.ndarray:

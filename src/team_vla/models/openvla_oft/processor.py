@@ -42,6 +42,7 @@ from .image import (
     libero_pipeline,
     normalize_for_towers,
     official_server_frame,
+    processor_frame,
 )
 from .preprocessor_config import FILE_NAME as PREPROCESSOR_CONFIG
 from .preprocessor_config import read_tower_norms
@@ -63,6 +64,8 @@ EOS_TOKEN_ID = 2
 PAD_TOKEN_ID = 32000
 EMPTY_PIECE_ID = 29871  # SentencePiece "▁" alone: the official prompt's last token
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer.model")
+#: what :meth:`OFTProcessor.encode_images` can take its frames to be
+IMAGE_PIPELINES = ("libero", "prepared", "processor")
 
 
 def build_prompt(instruction: str) -> tuple[str, tuple[int, int]]:
@@ -342,14 +345,21 @@ class OFTProcessor:
         return {"input_ids": input_ids, "attention_mask": attention_mask, "instruction_mask": instruction_mask}
 
     # ------------------------------------------------------------------ images
-    def encode_images(self, images: Sequence[Sequence[np.ndarray]], prepared: bool = False) -> torch.Tensor:
-        """(B, 6 * V, S, S) float32 pixel values from raw env frames (batch of view lists).
+    def encode_images(self, images: Sequence[Sequence[np.ndarray]], pipeline: str = "libero") -> torch.Tensor:
+        """(B, 6 * V, S, S) float32 pixel values from camera frames (batch of view lists).
 
-        Each frame goes through :func:`.image.libero_pipeline` (rotation included) and
-        :func:`.image.normalize_for_towers`; views keep their order (agent view, then wrist).
-        ``prepared=True``: the frames are what the official client sends (already rotated and
-        resized to S x S): only the official server's steps run (:func:`.image.official_server_frame`).
+        ``pipeline`` says what the frames are and so which steps run before
+        :func:`.image.normalize_for_towers` (views keep their order: agent view, then wrist):
+
+        * ``"libero"``: raw env frames; the whole LIBERO pipeline (:func:`.image.libero_pipeline`,
+          rotation included), as the official evals;
+        * ``"prepared"``: what the official OpenVLA-OFT client sends (already rotated and resized
+          to S x S): only that server's steps (:func:`.image.official_server_frame`);
+        * ``"processor"``: any RGB frame, through the HF processor alone
+          (:func:`.image.processor_frame`), as the official OpenVLA ``deploy.py`` server.
         """
+        if pipeline not in IMAGE_PIPELINES:
+            raise ValueError(f"pipeline must be one of {list(IMAGE_PIPELINES)}, got {pipeline!r}")
         if not isinstance(images, (list, tuple)) or len(images) == 0:
             raise ValueError(f"images must be a non-empty list (batch) of lists of frames, got {type(images).__name__}")
         per_sample = []
@@ -373,8 +383,10 @@ class OFTProcessor:
             chans = []
             for v, frame in enumerate(sample):
                 frame = check_frame(frame, name=f"images[{b}][{v}]")
-                if prepared:
+                if pipeline == "prepared":
                     processed = official_server_frame(frame, self.image_size, self.center_crop, name=f"images[{b}][{v}]")
+                elif pipeline == "processor":
+                    processed = processor_frame(frame, self.image_size)
                 else:
                     processed = libero_pipeline(frame, self.image_size, center_crop=self.center_crop)
                 chans.append(normalize_for_towers(processed, size=self.image_size, norms=self.tower_norms))
