@@ -19,10 +19,12 @@ layers are inside the backbone time) as % of the full forward.
     python benchmarks/methods_speedup.py --config tiny --repeats 2 --warmup 1       # smoke run
 
 Consecutive-query mode (``--consecutive N``, see ``team_vla.bench.consecutive``): the temporal
-methods (VLA-Cache, SpecPrune-VLA) and TEAM on N query frames of a real LIBERO episode, each
-configuration keeping its own per-episode state across the sequence:
+methods (VLA-Cache, SpecPrune-VLA at its defaults and with its dynamic stage) and TEAM on N
+queries of a real LIBERO episode, each configuration keeping its own per-episode state across the
+sequence and getting every executed env step's frames as the rollout hands them (``--only`` picks
+configurations, ``full`` always runs):
 
-    python benchmarks/methods_speedup.py --consecutive 10 --frames results/libero_queries.npz --json results/temporal.json
+    python benchmarks/methods_speedup.py --consecutive 10 --frames results/libero_steps.npz --json results/temporal.json
 """
 
 from __future__ import annotations
@@ -92,9 +94,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--only", nargs="*", default=None, help="subset of config names (full always runs)")
     parser.add_argument("--json", default=None)
     parser.add_argument("--consecutive", type=int, default=None,
-                        help="consecutive-query mode: N query frames of a LIBERO episode (temporal methods)")
-    parser.add_argument("--frames", default="results/libero_queries.npz",
-                        help="consecutive mode: the query frames (rendered from LIBERO and saved here if missing)")
+                        help="consecutive-query mode: N queries of a LIBERO episode (temporal methods)")
+    parser.add_argument("--frames", default="results/libero_steps.npz",
+                        help="consecutive mode: every env step's frames (rendered from LIBERO and saved here if missing)")
     parser.add_argument("--no-team", action="store_true", help="consecutive mode: leave TEAM out")
     args = parser.parse_args(argv)
     if args.consecutive is not None and args.consecutive < 1:

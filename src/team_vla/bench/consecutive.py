@@ -1,20 +1,29 @@
 """Consecutive-query mode of the methods benchmark: the temporal methods (VLA-Cache,
-SpecPrune-VLA) on a sequence of query frames from a real LIBERO episode, against the full model.
+SpecPrune-VLA) on the frames of a real LIBERO episode, against the full model.
 
-The sequence: LIBERO ``libero_spatial`` task 0, initial state 0, seed 0, the protocol's reset and
+The episode: LIBERO ``libero_spatial`` task 0, initial state 0, seed 0, the protocol's reset and
 10 no-ops, then a *fixed* action sequence (a slow circle in x/y with a descent and a rise,
 gripper open: :func:`fixed_action`; not a policy's actions, so every configuration sees the same
-frames); the raw frames and robot state are kept every 8 env steps (the open-loop chunk), i.e.
-exactly what a policy would be queried with. They are saved to ``--frames`` (npz) and reused.
+frames). The raw frames, robot state and action of **every** env step are saved to ``--frames``
+(npz) and reused: ``queries`` x 8 steps.
+
+Each configuration runs the episode as the LIBERO rollout does: it queries at an env step, hands
+the chunk about to be executed (the fixed actions of the next 8 steps) to its method
+(``observe_actions``: SpecPrune-VLA's velocity switch, which may stop the chunk early to re-plan
+on entering precise mode), executes that many steps, handing each executed step's frames to a
+method that keeps a per-step buffer (``needs_step_frames``: SpecPrune-VLA's reference frame,
+1-5 steps back), then queries again. So SpecPrune runs with its published defaults (per-step
+reference, re-plan), and a re-plan moves its next query earlier than the full model's.
 
 After ``--warmup`` untimed full-model forwards, each configuration keeps its own compressor
-for the whole sequence (reset once at its start, as the rollout does); the queries are interleaved (query i of every configuration, then query
-i + 1) so machine noise hits all alike; SpecPrune-VLA is handed the 8 actions executed after
-each query (its velocity switch). Reported per configuration and query: ``predict_action``
-wall time, paired speed-up full / method at the same query (first query, and the median over
-the others = steady state), FLOPs % of the full model (attention priced at the keys each layer
-attended to; the methods' side softmax QK^T and TEAM's own matmuls included), the method's own
-timed work, and the bytes it holds between queries.
+for the whole episode (reset once at its start, as the rollout does); the queries are interleaved
+(query i of every configuration, then query i + 1) so machine noise hits all alike. Reported per
+configuration and query: the env step it ran at, ``predict_action`` wall time, paired speed-up
+full / method at the same query index (first query, and the median over the others = steady
+state), FLOPs % of the full model (attention priced at the keys each layer attended to; the
+methods' side softmax QK^T and TEAM's own matmuls included), the method's own timed work, the
+time spent handing the step frames over (the image pipeline of every executed step; outside
+``predict_action``, reported apart), and the bytes it holds between queries.
 """
 
 from __future__ import annotations
@@ -44,8 +53,9 @@ def fixed_action(step: int) -> np.ndarray:
     return np.array([0.5 * math.cos(phase), 0.5 * math.sin(phase), z, 0.0, 0.0, 0.0, -1.0])
 
 
-def render_queries(queries: int, path: Path) -> dict[str, Any]:
-    """Render ``queries`` query observations (8 env steps apart) and save them to ``path``."""
+def render_steps(steps: int, path: Path) -> dict[str, Any]:
+    """Render ``steps`` env steps of the fixed episode (the frames before each step's action)
+    and save them to ``path``."""
     from team_vla.eval.libero_env import close_env, get_task, load_init_states, make_env, reset_env
     from team_vla.eval.protocol import NOOP_ACTION, NUM_NOOP_STEPS, policy_input
 
@@ -56,17 +66,13 @@ def render_queries(queries: int, path: Path) -> dict[str, Any]:
         for _ in range(NUM_NOOP_STEPS):
             obs, _, _, _ = env.step(list(NOOP_ACTION))
         agent, wrist, proprio, actions = [], [], [], []
-        step = 0
-        for _ in range(queries):
+        for step in range(steps):
             q = policy_input(obs)
             agent.append(q.agent_frame)
             wrist.append(q.wrist_frame)
             proprio.append(q.proprio)
-            chunk = [fixed_action(step + i) for i in range(STRIDE)]
-            actions.append(np.stack(chunk))
-            for a in chunk:
-                obs, _, _, _ = env.step(a.tolist())
-            step += STRIDE
+            actions.append(fixed_action(step))
+            obs, _, _, _ = env.step(actions[-1].tolist())
     finally:
         close_env(env)
     data = dict(agent=np.stack(agent), wrist=np.stack(wrist), proprio=np.stack(proprio), actions=np.stack(actions),
@@ -76,13 +82,24 @@ def render_queries(queries: int, path: Path) -> dict[str, Any]:
     return data
 
 
-def load_queries(path: Path, queries: int) -> dict[str, Any]:
+def load_steps(path: Path, queries: int) -> dict[str, Any]:
+    """The episode's per-step frames for ``queries`` queries (rendered if the file lacks them;
+    a file of the older query-frames-only layout, actions (N, 8, 7), is rendered again)."""
+    steps = queries * STRIDE
     if path.is_file():
         with np.load(path) as f:
             data = {k: f[k] for k in f.files}
-        if len(data["agent"]) >= queries:
+        if data["actions"].ndim == 2 and len(data["agent"]) >= steps:
             return data
-    return render_queries(queries, path)
+    return render_steps(steps, path)
+
+
+def _observe_step(model: Any, compressor: Any, images: list[np.ndarray]) -> float:
+    """Hand one executed step's frames to the configuration's method; the wall time (ms)."""
+    model.compressor = compressor
+    t = time.perf_counter()
+    model.observe_step(images)
+    return (time.perf_counter() - t) * 1e3
 
 
 def _forward(model: Any, compressor: Any, images: list[np.ndarray], instruction: str, proprio: np.ndarray) -> tuple[float, Any]:
@@ -108,35 +125,53 @@ def query_flops(model: Any, compressor: Any, spec: Any, stats: Any, n_instr: int
     return flops
 
 
-def run_consecutive(model: Any, args: Any, label: str) -> dict[str, Any]:
-    depth = model.config.text.num_hidden_layers
-    data = load_queries(Path(args.frames), args.consecutive)
-    n = args.consecutive
-    instruction = str(data["instruction"])
+def consecutive_specs(depth: int, no_team: bool, only: list[str] | None) -> dict[str, Any]:
+    """The configurations, each method at its published defaults (``full`` always runs)."""
     specs: dict[str, Any] = {"full": None}
-    if not args.no_team:
+    if not no_team:
         name, team = next((k, v) for k, v in team_configs(196, 80).items() if k.startswith("paper_budget"))
         specs[f"team_{name}"] = team if depth > 16 else team.replace(merge_layer=depth // 2)
     for method in METHODS:
-        # the recorded episode holds the query frames only, and ran whole chunks: SpecPrune
-        # compares with the previous query's frame and does not re-plan here (labelled in its options)
-        fixed = {"reference": "query", "replan": False} if method == "specprune" else {}
-        specs[f"{method}_default"] = make_options(method, **fixed).fit_to_depth(depth)
+        specs[f"{method}_default"] = make_options(method).fit_to_depth(depth)
+    # SpecPrune-VLA's dynamic stage (off in its release): per camera, cut after its layers
+    specs["specprune_dynamic"] = make_options("specprune", dynamic=True).fit_to_depth(depth)
+    if only:
+        unknown = sorted(set(only) - set(specs))
+        if unknown:
+            raise ValueError(f"--only {unknown}: the consecutive mode's configurations are {list(specs)}")
+        specs = {k: v for k, v in specs.items() if k == "full" or k in only}
+    return specs
+
+
+def run_consecutive(model: Any, args: Any, label: str) -> dict[str, Any]:
+    depth = model.config.text.num_hidden_layers
+    n = args.consecutive
+    data = load_steps(Path(args.frames), n)
+    instruction = str(data["instruction"])
+    specs = consecutive_specs(depth, args.no_team, getattr(args, "only", None))
     n_instr = int(model.processor([[data["agent"][0], data["wrist"][0]]], [instruction])["instruction_mask"].sum())
     rows: dict[str, dict[str, list[Any]]] = {k: {"ms": [], "flops": [], "own_ms": [], "state_bytes": [], "visual": [],
-                                                  "info": []} for k in specs}
+                                                  "info": [], "env_step": [], "executed": [], "step_frames_ms": []}
+                                             for k in specs}
     compressors = {k: make_compressor(v) for k, v in specs.items()}
+    at = {k: 0 for k in specs}  # each configuration's env step
     for c in compressors.values():
         c.check_model(depth)
         c.reset()  # the episode starts
     for _ in range(args.warmup):  # untimed: the process's first forwards are slow (allocator, kernels)
         _forward(model, make_compressor(None), [data["agent"][0], data["wrist"][0]], instruction, data["proprio"][0])
     for i in range(n):
-        images = [data["agent"][i], data["wrist"][i]]
         for name, spec in specs.items():
-            ms, st = _forward(model, compressors[name], images, instruction, data["proprio"][i])
-            compressors[name].observe_actions(data["actions"][i])
-            flops = query_flops(model, compressors[name], spec, st, n_instr)
+            t, c = at[name], compressors[name]
+            ms, st = _forward(model, c, [data["agent"][t], data["wrist"][t]], instruction, data["proprio"][t])
+            execute = c.observe_actions(data["actions"][t : t + STRIDE])  # the chunk about to run
+            executed = STRIDE if execute is None else max(1, int(execute))
+            step_ms = 0.0
+            if c.needs_step_frames:  # the executed steps without a query, as the rollout hands them
+                for j in range(t + 1, t + executed):
+                    step_ms += _observe_step(model, c, [data["agent"][j], data["wrist"][j]])
+            at[name] = t + executed
+            flops = query_flops(model, c, spec, st, n_instr)
             r = rows[name]
             r["ms"].append(ms)
             r["flops"].append(flops)
@@ -144,7 +179,11 @@ def run_consecutive(model: Any, args: Any, label: str) -> dict[str, Any]:
             r["state_bytes"].append(st.state_bytes[0] if st.state_bytes else 0)
             r["visual"].append([max(0, row[0] - (st.seq_len_per_layer[0][0] - st.visual_in[0])) for row in st.seq_len_per_layer])
             r["info"].append(dict(st.info))
-        print(f"query {i + 1}/{n}: " + ", ".join(f"{k} {rows[k]['ms'][-1]:.0f} ms" for k in specs), flush=True)
+            r["env_step"].append(t)
+            r["executed"].append(executed)
+            r["step_frames_ms"].append(step_ms)
+        print(f"query {i + 1}/{n}: " + ", ".join(f"{k} {rows[k]['ms'][-1]:.0f} ms (step {rows[k]['env_step'][-1]})"
+                                                for k in specs), flush=True)
     model.compressor = make_compressor(None)
     full = rows["full"]
     out_rows = []
@@ -172,16 +211,21 @@ def run_consecutive(model: Any, args: Any, label: str) -> dict[str, Any]:
             "state_bytes_max": max(r["state_bytes"]),
             "visual_tokens_per_layer_per_query": r["visual"],
             "info_per_query": r["info"],
+            "env_step_per_query": r["env_step"],
+            "executed_per_query": r["executed"],
+            "step_frames_ms_per_query": r["step_frames_ms"],
         }
         out_rows.append(row)
         steady = row["speedup_steady"] if row["speedup_steady"] is not None else float("nan")
         fsteady = row["flops_percent_steady"] if row["flops_percent_steady"] is not None else float("nan")
         print(f"{name:<34}{row['speedup_first']:>7.2f}x{steady:>8.2f}x{row['flops_percent_first']:>13.1f}%"
               f"{fsteady:>14.1f}%{row['own_percent_steady']:>6.2f}%{row['state_bytes_max'] / 2**20:>9.1f}")
-    print(f"\n{label}; {n} consecutive queries ({STRIDE} env steps apart) of {SUITE} task {TASK}, fixed actions; "
+    print(f"\n{label}; {n} consecutive queries (every {STRIDE} env steps unless a method re-plans) of {SUITE} task "
+          f"{TASK}, fixed actions, every executed step's frames to the methods that keep them; "
           f"{args.warmup} untimed warm-up forward(s), then one pass, "
           "queries interleaved across configurations; speed-up = full / config at the same query (first query; "
           "steady = median over queries 2..N); FLOPs include the vision towers.")
     return {"rows": out_rows, "queries": n, "warmup": args.warmup, "stride_env_steps": STRIDE, "suite": SUITE, "task": TASK,
             "init_state": INIT, "seed": SEED, "instruction": instruction, "actions": "fixed (fixed_action)",
+            "step_frames": "every executed env step without a query, to methods with needs_step_frames",
             "frames_file": str(args.frames)}
