@@ -455,3 +455,27 @@ def test_ctrl_c_on_the_driver_leaves_the_episode_in_flight_to_be_rerun(
     outcome = run()  # the same command again
     assert (outcome.ran, outcome.successes) == (1, 1) and _status(db) == [(0, "finished", 2)]
     assert time.monotonic() - t0 < 120
+
+
+@pytest.mark.slow  # an actor importing torch and building the tiny OpenVLA: CI's slow pass runs it
+def test_eval_ray_runs_the_original_openvla_as_a_local_run(cluster: str, tmp_path: Path, task: TaskInfo) -> None:
+    """``eval --model openvla --ray``: the actors build the original OpenVLA (they used to build
+    an OFT policy, for which 'openvla-tiny' is no model); the stored episode equals a local one."""
+    from team_vla import cli
+    from team_vla.eval.distributed import policy_factory
+
+    args = cli.build_parser().parse_args(["eval", "--suite", "libero_spatial", "--model", "openvla", "--random-model",
+                                          "openvla-tiny", "--method", "fastv", "--ray", "--db", str(tmp_path / "r.db")])
+    cli.validate_eval_args(args)
+    plan = EvalPlan(suite="libero_spatial", tasks=(0,), trials=1, max_steps=3)
+    with ResultStore(tmp_path / "ray.sqlite") as store:
+        outcome = run_eval_ray(plan, policy_factory(args, "libero_spatial"), store, version=team_vla.__version__,
+                               options=RayOptions(workers=1), progress=False, env_factory=FakeEnv, tasks=[task])
+    assert outcome.ran == 1
+    local = build_policy(family="openvla", suite="libero_spatial", random_model="openvla-tiny", method="fastv")
+    with ResultStore(tmp_path / "local.sqlite") as store:
+        run_eval(plan, local, store, version=team_vla.__version__, progress=False, env_factory=FakeEnv, tasks=[task])
+    (ray_row,), (local_row,) = episode_rows(tmp_path / "ray.sqlite"), episode_rows(tmp_path / "local.sqlite")
+    assert ray_row["pid"] != os.getpid() and ray_row["model_id"].endswith("[openvla]")
+    assert ray_row["status"] == "finished" and ray_row["num_queries"] == 3  # one action per query
+    assert {k: ray_row[k] for k in SAME} == {k: local_row[k] for k in SAME}
