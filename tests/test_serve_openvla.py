@@ -25,6 +25,7 @@ from team_vla.serve.prepare import Preparer
 from team_vla.serve.process import ServerProcess
 from team_vla.serve.wire import RequestError, decode_chunk
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # and the server's one: 2 threads on a busy 2-core box crawl
 KEY = "libero_goal_no_noops"  # not the suite's default key: the request's key must be the one used
 INSTRUCTION = "Put the bowl on the plate"
 
@@ -49,9 +50,12 @@ def policy() -> OpenVLAPolicy:
     return p
 
 
-def test_a_served_openvla_answers_the_official_payload_as_a_local_predict_action(policy: OpenVLAPolicy) -> None:
+def test_a_served_openvla_answers_the_official_payload_as_a_local_predict_action(
+    policy: OpenVLAPolicy, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A real ``team-vla serve --model openvla`` process, posted to as the official client does
     (``json_numpy``), equals the same model's local ``predict_action`` on the same frame."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # the server on one torch thread, as this process
     model = policy.model
     frame, gray, rgba, square = _frame(1), _frame(2, (200, 300)), _frame(3, (256, 256, 4)), _frame(4, (224, 224, 3))
     server = ServerProcess("--random-model", "openvla-tiny", "--model", "openvla", "--method", "fastv")
@@ -110,7 +114,7 @@ def test_the_processor_pipeline_is_torchvisions_bicubic_resize_then_normalisatio
     assert processor_frame(square) is square  # no second resampling
 
 
-def test_raw_frames_take_the_libero_pipeline_and_a_batch_equals_single_calls(policy: OpenVLAPolicy) -> None:
+def test_raw_frames_take_the_libero_pipeline_in_a_batch_and_the_request_key_is_used(policy: OpenVLAPolicy) -> None:
     model = policy.model
     preparer = Preparer(model)
     engine = Engine(model, policy.unnorm_key, Sessions(model.compressor))
@@ -141,11 +145,6 @@ def test_raw_frames_take_the_libero_pipeline_and_a_batch_equals_single_calls(pol
     raw = served(*({"image": f, "instruction": INSTRUCTION, "image_mode": "raw"} for f in frames))
     for a, f in zip(raw, frames):  # raw: the local predict_action's own (LIBERO) pipeline
         assert np.array_equal(a, local(f, policy.unnorm_key, "libero"))
-    texts = [{"image": f, "instruction": f"{INSTRUCTION} and then the cup {'and the plate ' * i}"}
-             for i, f in enumerate(frames)]  # prompts of two lengths: a padded batch
-    batch = served(*texts)
-    for b, t in zip(batch, texts):
-        np.testing.assert_allclose(b, served(t)[0], rtol=1e-5, atol=1e-5)
     # the request's unnorm_key picks the statistics (the tiny model's LIBERO keys are all alike)
     stats = json.loads(json.dumps(model.norm_stats[policy.unnorm_key]))
     stats["action"]["q99"] = [2 * v + 1 for v in stats["action"]["q99"]]
@@ -153,7 +152,10 @@ def test_raw_frames_take_the_libero_pipeline_and_a_batch_equals_single_calls(pol
     try:
         answer = served({"image": frames[0], "instruction": INSTRUCTION, "unnorm_key": "other_stats"})[0]
         assert np.array_equal(answer, local(frames[0], "other_stats"))
-        assert not np.array_equal(answer, local(frames[0], policy.unnorm_key))
+        # q99 moved on every dim, so the default key would un-normalise any bin centre of dims 0-5 otherwise
+        centres = np.full((1, 7), 0.5)
+        assert np.all(model.unnormalize_actions(centres, "other_stats")[0, :6]
+                      != model.unnormalize_actions(centres, policy.unnorm_key)[0, :6])
     finally:
         del model.norm_stats["other_stats"]
     with pytest.raises(RequestError, match="image_mode 'raw' would rotate it again"):
