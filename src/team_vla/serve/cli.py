@@ -57,7 +57,8 @@ def register(sub: Any) -> None:
     p.add_argument("--image-mode", choices=("prepared", "raw"), default=L.DEFAULT_IMAGE_MODE,
                    help="what a request's frames are unless it says 'image_mode': 'prepared' (default, as the official "
                    "server): the official client's 224 x 224 frames, already rotated and resized; 'raw': frames as "
-                   "the LIBERO env renders them (the server rotates, JPEG round-trips, resizes)")
+                   "the LIBERO env renders them (the server rotates, JPEG round-trips, resizes); with --model openvla, "
+                   "'prepared' is its official server's: any frame through the processor alone")
     p.add_argument("--max-prompt-tokens", type=int, default=L.DEFAULT_MAX_PROMPT_TOKENS,
                    help=f"longest prompt in tokens (default {L.DEFAULT_MAX_PROMPT_TOKENS}; at most what the "
                    "model's positions leave)")
