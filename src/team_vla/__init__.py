@@ -14,7 +14,7 @@ from team_vla.config import TeamConfig
 
 __version__ = "0.1.0"
 
-__all__ = ["TeamConfig", "TeamCompressor", "compress", "compressed", "OpenVLA", "OpenVLAConfig", "OpenVLAOFT", "Pi0", "methods", "__version__"]
+__all__ = ["TeamConfig", "TeamCompressor", "compile", "compress", "compressed", "OpenVLA", "OpenVLAConfig", "OpenVLAOFT", "Pi0", "methods", "__version__"]
 
 
 def __getattr__(name: str) -> Any:
@@ -31,6 +31,10 @@ def __getattr__(name: str) -> Any:
         import importlib
 
         return importlib.import_module("team_vla.methods")
+    if name == "compile":  # torch.compile of a model's forward (team_vla.graphs; pulls in torch._dynamo)
+        from team_vla.graphs import compile
+
+        return compile
     if name == "Pi0":
         from team_vla.models.pi0 import Pi0
 

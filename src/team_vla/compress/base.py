@@ -304,6 +304,25 @@ class Compressor:
     def __init__(self) -> None:
         self.stats = CompressionStats()
 
+    # -- where the hooks act (what a compiled forward plans its graphs around) -------
+    @property
+    def before_layers(self) -> frozenset[int] | None:
+        """Layers at which :meth:`before_layer` may change the state; None: any layer (a
+        method that overrides ``before_layer`` without saying where). A compiled forward
+        (``team_vla.compile``) runs the layers between two of them as one graph and calls
+        ``before_layer`` only there, so a method must list every layer it acts at."""
+        return None if type(self).before_layer is not Compressor.before_layer else frozenset()
+
+    @property
+    def hook_layers(self) -> frozenset[int] | None:
+        """Every layer where a hook of this method acts (probabilities, keys/values, MLP input,
+        removed layers, ``before_layer``); None: any layer. What the compiled forward's
+        segment plan (:func:`team_vla.compress.segments.plan_layers`) splits at."""
+        before = self.before_layers
+        if before is None:
+            return None
+        return frozenset(self.attention_layers | self.kv_layers | self.mlp_layers | self.skip_layers | before)
+
     # -- lifecycle -------------------------------------------------------------------
     def check_model(self, num_layers: int) -> None:
         """Raise ``ValueError`` if this method cannot run on a backbone of ``num_layers``."""

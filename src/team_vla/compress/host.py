@@ -8,6 +8,8 @@ of the temporal methods) the same way everywhere.
 
 from __future__ import annotations
 
+from typing import Any, Callable
+
 from team_vla.compress.base import Compressor
 from team_vla.compress.layout import check_buckets
 
@@ -36,6 +38,28 @@ class CompressorHost:
     def buckets(self, value: object) -> None:
         self._buckets = check_buckets(value)
 
+    #: the compiled graphs ``team_vla.compile`` attached (``team_vla.graphs.ModelGraphs``);
+    #: None: the eager forward
+    _graphs: Any = None
+
+    @property
+    def compile_mode(self) -> str | None:
+        """The ``team_vla.compile`` mode, or None when the model runs eagerly."""
+        return None if self._graphs is None else self._graphs.mode
+
+    def warmup(self, example: Any = None, *, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+        """Compile the graphs the buckets need (a compiled model only): one forward on
+        ``example`` (a dict of ``forward_tokens`` inputs; None: a synthetic query), then every
+        layer run of the attached method at every bucket width. ``progress(msg)`` is called
+        per graph; returns ``{"graphs": int, "seconds": float, "widths": [int, ...]}``."""
+        if self._graphs is None:
+            raise RuntimeError(f"{type(self).__name__}.warmup needs a compiled model: call team_vla.compile(model) first")
+        return self._graphs.warmup(example, progress)
+
+    def run_graph(self, name: str, module: Callable[..., Any], *args: Any) -> Any:
+        """``module(*args)``: through its compiled graph ``name`` when the model is compiled."""
+        return module(*args) if self._graphs is None else self._graphs.run(name, module, *args)
+
     @property
     def compressor(self) -> Compressor:
         return self._compressor
@@ -51,6 +75,8 @@ class CompressorHost:
                 "does not pass its camera frames to a compressor (OpenVLA-OFT does; pi0 does not)"
             )
         self._compressor = value
+        if self._graphs is not None:
+            self._graphs.replan()  # the new method's hook layers split the layer runs
 
     def reset(self) -> None:
         """Episode boundary: forget per-episode compressor state (frames, caches of temporal methods)."""

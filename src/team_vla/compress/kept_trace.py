@@ -100,6 +100,10 @@ class KeptSetRecorder(Compressor):
         return self.inner.needs_frames
 
     @property
+    def before_layers(self) -> frozenset[int] | None:  # type: ignore[override]
+        return self.inner.before_layers
+
+    @property
     def mlp_layers(self) -> frozenset[int]:  # type: ignore[override]
         return self.inner.mlp_layers
 

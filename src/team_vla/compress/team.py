@@ -165,6 +165,13 @@ class TeamCompressor(Compressor):
         self.stats.defer("kept_patches", lists)
 
     # ------------------------------------------------------------------ stage 2
+    @property
+    def before_layers(self) -> frozenset[int]:  # type: ignore[override]
+        """Stage 2 acts before ``merge_layer`` only: a compiled forward runs layers
+        0..merge_layer-1 and merge_layer..N-1 as two graphs, the stages eagerly in between."""
+        cfg = self.config
+        return frozenset() if cfg.merge_budget is None else frozenset({cfg.merge_layer})
+
     def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
         cfg = self.config
         if cfg.merge_budget is None or layer != cfg.merge_layer:

@@ -95,6 +95,11 @@ class FastVCompressor(Compressor):
             rows = state.layout.mask(*QUERY_ROLES[self.options.query])
             self._scores = query_attention(probs, rows, vis_pos)
 
+    @property
+    def before_layers(self) -> frozenset[int]:  # type: ignore[override]
+        """It prunes before the layer after each one it scores (a compiled forward splits there)."""
+        return frozenset(layer + 1 for layer in self.attention_layers)
+
     def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
         if layer != self.options.score_layer + 1 or self._scores is None:
             return state

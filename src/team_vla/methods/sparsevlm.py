@@ -42,6 +42,8 @@ takes its cluster centre's position with ``positions="original"``. ``recycle``,
 values and can be set one by one (ablations).
 
 Host reads (tests/test_host_reads.py): 28 per query on the 8-layer test model. Each pruning layer reads its kept counts, and the recycled tokens' count and clusters for each sample (variable sizes, picked on the host). It also builds its own layout, so it is not padded to buckets.
+
+Compiled forward (``team_vla.compile``, docs/compile.md): these reads keep it from being one fullgraph forward. The towers, projector, head and the layer runs between its scoring layers are compiled and its hooks run eagerly. After its first cut its own layout is off the bucket ladder, so the runs after it stay eager as well.
 """
 
 from __future__ import annotations
@@ -327,6 +329,11 @@ class SparseVLMCompressor(Compressor):
         return torch.stack(
             [p[b, select_heads(p[b], self._raters[b], visual[b], o.top_heads)].mean(dim=0) for b in range(p.shape[0])]
         )
+
+    @property
+    def before_layers(self) -> frozenset[int]:  # type: ignore[override]
+        """It prunes before the layer after each one it scores (a compiled forward splits there)."""
+        return frozenset(layer + 1 for layer in self.attention_layers)
 
     def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
         pending = self._pending.pop(layer, None)

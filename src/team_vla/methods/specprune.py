@@ -60,6 +60,8 @@ Choices and deviations, on purpose:
   gives each row its own compressor). ``layer_skip`` (off in the release) is not offered.
 
 Host reads (tests/test_host_reads.py): 11 per query on the 8-layer test model. The static and dynamic stages choose their tokens on the host: flags, counts and a prompt-length read per stage.
+
+Compiled forward (``team_vla.compile``, docs/compile.md): these reads keep it from being one fullgraph forward. Its scored layers 0 and 1 and its cuts run eagerly. The towers, projector, head and the layer run after layer 2 (split after each dynamic prune layer) are compiled.
 """
 
 from __future__ import annotations
@@ -388,6 +390,12 @@ class SpecPruneCompressor(FrameDiffCompressor):
             if o.dynamic and layer in o.dynamic_score_layers and not self._dynamic_done:
                 assert self._scores is not None
                 self._scores = dynamic_update_per_view(self._scores, probs, state, layer, self._depth, o.dynamic_decay)
+
+    @property
+    def before_layers(self) -> frozenset[int]:  # type: ignore[override]
+        """Its static stage cuts before layers 1 and 2, the dynamic one after each prune layer."""
+        o = self.options
+        return frozenset({1, 2} | ({layer + 1 for layer in o.dynamic_prune_layers} if o.dynamic else set()))
 
     def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
         o = self.options

@@ -25,6 +25,8 @@ fewer tokens. With a constant ``r`` every sample of a batch keeps the same count
 padding never enters the metric.
 
 Host reads (tests/test_host_reads.py): 25 per query on the 8-layer test model, 3 per merge layer: the kept counts after the merge (ToMe's order is gathered by ``take``), the packed visual width, and its stats.
+
+Compiled forward (``team_vla.compile``, docs/compile.md): these reads keep it from being one fullgraph forward. Its merge layers (every layer with the defaults) run eagerly. Only the towers, the projector and the head are compiled, plus any layer run outside ``layers``.
 """
 
 from __future__ import annotations

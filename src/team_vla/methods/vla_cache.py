@@ -52,6 +52,8 @@ Choices (peers-temporal.md 1(c), (f)):
   gives each row its own compressor).
 
 Host reads (tests/test_host_reads.py): 7 per query on the 8-layer test model. Static-patch detection and relevance ranking run on the host between queries, and the reduced sequence is checked against the cache. It is never padded to buckets, because the cache is indexed by the unpadded sequence.
+
+Compiled forward (``team_vla.compile``, docs/compile.md): these reads keep it from being one fullgraph forward. Every layer scores its attention and writes the cache, so the whole backbone runs eagerly. Only the towers, the projector and the head are compiled.
 """
 
 from __future__ import annotations
@@ -243,6 +245,11 @@ class VLACacheCompressor(FrameDiffCompressor):
             and prompt.shape == signature[1].shape
             and bool(torch.equal(prompt, signature[1]))
         )
+
+    @property
+    def before_layers(self) -> frozenset[int]:  # type: ignore[override]
+        """The layers this query removes reusable tokens at (every layer is a hook layer anyway)."""
+        return frozenset(self._removal)
 
     def before_layer(self, layer: int, state: SequenceState) -> SequenceState:
         k = self._removal.get(layer)

@@ -18,7 +18,7 @@ decode steps attend to the compressed cache.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -189,16 +189,18 @@ class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
         frames = frames_from_pixel_values(pixel_values.to(dev), norms) if self._compressor.needs_frames else None
         pixel_values = pixel_values.to(device=dev, dtype=dtype)
         with Timer(timing, "vision", dev):
-            features = self.vision_backbone(pixel_values)
+            features = self.run_graph("vision", self.vision_backbone, pixel_values)
         with Timer(timing, "projector", dev):
-            patches = self.projector(features)
+            patches = self.run_graph("projector", self.projector, features)
         lm = self.language_model.model
         grid = self.vision_backbone.grid
         with Timer(timing, "backbone", dev):
             ids = [torch.tensor(r.ids, dtype=torch.long, device=dev) for r in rows]
             token_emb = list(torch.split(lm.embed_tokens(torch.cat(ids)), [len(r.ids) for r in rows]))
             hidden, position_ids, layout = assemble_prefill(rows, token_emb, patches, grid)
+            layout = replace(layout, buckets=self.buckets if self._compressor.pads_to_buckets else None)
             state = SequenceState(hidden, position_ids, layout, extras={"pixel_values": pixel_values, "frames": frames})
+            state = state.padded_to(layout.bucket_width(layout.seq_len))  # the prompt to its bucket
             cache: list[LayerKV | None] = []
             state = lm(state, self._compressor, timing if self.profile_layers else None, kv_cache=cache)
             counts = state.layout.readout_count.tolist()
@@ -234,6 +236,11 @@ class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
             layout=state.layout,
             prefill_lengths=lengths,
         )
+
+    def warmup_example(self, batch: int = 1) -> dict[str, Tensor]:
+        """``forward_tokens`` inputs of a synthetic query (a gray frame)."""
+        inputs = self.example_prompt(batch)
+        return {k: inputs[k] for k in ("input_ids", "pixel_values", "attention_mask", "instruction_mask") if k in inputs}
 
     # ------------------------------------------------------------------ statistics
     def resolve_unnorm_key(self, unnorm_key: str | None = None) -> str:

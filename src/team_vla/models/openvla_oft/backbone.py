@@ -53,6 +53,7 @@ __all__ = [
     "LlamaBackbone",
     "key_padding_masks",
     "causal_masks",
+    "span_mask",
     "LayerKV",
 ]
 
@@ -62,6 +63,8 @@ KVHook = Callable[[Tensor, Tensor], tuple[Tensor, ...]]
 Masks = tuple[Tensor | None, Tensor | None]
 #: an extended key set's (B, S_k) validity -> its masks
 KeyMasks = Callable[[Tensor], Masks]
+#: a hook-free run of layers on plain tensors: (hidden, cos, sin, mask) -> (hidden, per-layer (key, value))
+SpanFunction = Callable[[Tensor, Tensor, Tensor, Tensor], "tuple[Tensor, tuple[tuple[Tensor, Tensor], ...]]"]
 
 
 @dataclass(frozen=True)
@@ -131,6 +134,15 @@ def key_padding_masks(
     additive = bias.to(dtype)[:, None, None, :].clone()
     additive.masked_fill_(~valid[:, None, None, :], torch.finfo(dtype).min)
     return additive, additive
+
+
+def span_mask(valid: Tensor, positions: Tensor, dtype: torch.dtype, bias: Tensor | None, causal: bool) -> Tensor:
+    """The attention mask of a compiled run of layers, always a tensor (so each width is one
+    graph): key padding (bidirectional) or :func:`causal_masks` (causal), with ``bias`` added.
+    Where the eager path uses no mask (nothing padded) it admits every key: the same result."""
+    if causal:
+        return causal_masks(valid, positions, dtype, bias, key_valid=valid)[0]  # type: ignore[return-value]
+    return key_padding_masks(valid, dtype, bias, padded=True)[0]  # type: ignore[return-value]
 
 
 def causal_masks(
@@ -316,6 +328,10 @@ class LlamaDecoderLayer(nn.Module):
 class LlamaBackbone(nn.Module):
     """Token embeddings, decoder layers and the final norm (the checkpoint's ``language_model.model``)."""
 
+    #: set by ``team_vla.compile``: ``(start, end, batch, width, keep_kv) -> graph | None``, the
+    #: compiled :meth:`span_function` of a hook-free run of layers (None: run it eagerly)
+    span_runner: Callable[[int, int, int, int, bool], "SpanFunction | None"] | None = None
+
     def __init__(self, cfg: LlamaTextConfig, causal: bool = False) -> None:
         super().__init__()
         self.cfg = cfg
@@ -381,8 +397,57 @@ class LlamaBackbone(nn.Module):
             state = before_mlp(compressor, i, replace(state, hidden=hidden), seq)
             return replace(state, hidden=layer.mlp_residual(state.hidden)), probs, False
 
-        state = run_layers(state, compressor, len(self.layers), step, layer_stats, "backbone")
+        runner = self.span_runner
+        span_masks = WhenReplaced(lambda layout, bias, pos: span_mask(layout.valid, pos, dtype, bias, causal))
+
+        def span(start: int, end: int, state: SequenceState) -> SequenceState | None:
+            """Layers start..end-1 through the compiled model's graph, or None (eager)."""
+            assert runner is not None
+            graph = runner(start, end, state.hidden.shape[0], state.hidden.shape[1], kv_cache is not None)
+            if graph is None:
+                return None
+            cos, sin = rope(state.position_ids)
+            hidden, kvs = graph(state.hidden, cos, sin, span_masks(state.layout, state.attention_bias, state.position_ids))
+            seq = layer_lengths(state.layout)
+            for _ in range(start, end):  # no hook inside: every layer of the run sees the same lengths
+                for series in ("seq_len_per_layer", "kv_len_per_layer", "mlp_len_per_layer"):
+                    compressor.stats.append_layer(series, seq)
+            if kv_cache is not None:
+                kv_cache.extend(LayerKV(k, v, state.layout.valid, state.attention_bias) for k, v in kvs)
+            return replace(state, hidden=hidden)
+
+        state = run_layers(
+            state, compressor, len(self.layers), step, layer_stats, "backbone", span if runner is not None else None
+        )
         return replace(state, hidden=self.norm(state.hidden))
+
+    def span_example(self, width: int, batch: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Inputs of :meth:`span_function` at ``width`` (zeros, positions 0..width-1, no padding):
+        what ``model.warmup`` compiles each run at."""
+        cfg, weight = self.cfg, self.embed_tokens.weight
+        hidden = torch.zeros(batch, width, cfg.hidden_size, dtype=weight.dtype, device=weight.device)
+        positions = torch.arange(width, device=weight.device).expand(batch, width)
+        cos, sin = rope_cos_sin(positions, cfg.head_dim, cfg.rope_theta, weight.dtype)
+        valid = torch.ones(batch, width, dtype=torch.bool, device=weight.device)
+        return hidden, cos, sin, span_mask(valid, positions, weight.dtype, None, self.causal)
+
+    def span_function(self, start: int, end: int, keep_kv: bool) -> SpanFunction:
+        """Layers ``start..end-1`` on plain tensors, what a compiled forward traces as one graph:
+        ``(hidden (B, S, D), cos, sin (B, S, hd), mask) -> (hidden, ((key, value) per layer if
+        keep_kv))``; ``mask`` is :func:`span_mask`'s (always a tensor: one graph per width)."""
+        layers = list(self.layers[start:end])
+        causal = self.causal
+
+        def run(hidden: Tensor, cos: Tensor, sin: Tensor, mask: Tensor) -> tuple[Tensor, tuple[tuple[Tensor, Tensor], ...]]:
+            used: list[tuple[Tensor, Tensor, Tensor | None]] = []
+            for layer in layers:
+                hidden, _ = layer.attention_residual(
+                    hidden, cos, sin, (mask, None), causal=causal, kv_out=used if keep_kv else None
+                )
+                hidden = layer.mlp_residual(hidden)
+            return hidden, tuple((k, v) for k, v, _ in used)
+
+        return run
 
 
 def _extended_causal_masks(state: SequenceState, dtype: torch.dtype) -> KeyMasks:

@@ -85,6 +85,11 @@ class PrismaticProperties:
     def device(self) -> torch.device:
         return self.language_model.model.embed_tokens.weight.device
 
+    @property
+    def graph_backbone(self) -> LlamaBackbone:
+        """The layer stack ``team_vla.compile`` compiles runs of (``span_function``)."""
+        return self.language_model.model
+
 
 class ProcessorSlot:
     """The processor a Prismatic model (OFT, OpenVLA) carries: a synthetic one for random
@@ -123,6 +128,13 @@ class ProcessorSlot:
         """(V, 3, H, W) frames of one sample's (1, 6 V, S, S) pixel values (exact recovery)."""
         norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
         return frames_from_pixel_values(pixel_values.to(self.device), norms)[0]
+
+    def example_prompt(self, batch: int = 1) -> dict[str, Tensor]:
+        """The processor's inputs for ``batch`` gray frames and a LIBERO instruction: a query
+        with the shapes of a real one (``model.warmup``'s default example)."""
+        frame = np.full((self.vision_backbone.image_size, self.vision_backbone.image_size, 3), 128, np.uint8)
+        views = [frame] * getattr(self.config, "num_images", 1)
+        return dict(self.processor([views] * batch, ["put the bowl on the plate"] * batch))
 
     def _attach_synthetic_processor(self) -> None:
         try:
@@ -284,9 +296,9 @@ class OpenVLAOFT(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
         frames = frames_from_pixel_values(pixel_values.to(dev), norms) if self._compressor.needs_frames else None
         pixel_values = pixel_values.to(device=dev, dtype=dtype)
         with Timer(timing, "vision", dev):
-            features = self.vision_backbone(pixel_values)
+            features = self.run_graph("vision", self.vision_backbone, pixel_values)
         with Timer(timing, "projector", dev):
-            patches = self.projector(features)
+            patches = self.run_graph("projector", self.projector, features)
             proprio_emb = self.proprio_projector(proprio.to(device=dev, dtype=dtype))
         lm = self.language_model.model
         with Timer(timing, "backbone", dev):
@@ -303,7 +315,7 @@ class OpenVLAOFT(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
             state = lm(state, self._compressor, timing if self.profile_layers else None)
             actions_hidden = read_out(state, cfg.num_readout)
         with Timer(timing, "head", dev):
-            normalized = self.action_head(actions_hidden)
+            normalized = self.run_graph("head", self.action_head, actions_hidden)
         stats = self._compressor.stats
         stats.timings_ms.update(timing.timings_ms)
         self.last_stats = stats
@@ -331,6 +343,12 @@ class OpenVLAOFT(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
         """Normalised actions (..., action_dim) -> dataset units, float64 (gripper unchanged)."""
         key = self.resolve_unnorm_key(unnorm_key)
         return unnormalize_actions(normalized, self.norm_stats[key]["action"])
+
+    def warmup_example(self, batch: int = 1) -> dict[str, Tensor]:
+        """``forward_tokens`` inputs of a synthetic query (gray frames, zero state)."""
+        inputs = self.example_prompt(batch)
+        keys = ("input_ids", "pixel_values", "attention_mask", "instruction_mask")
+        return {**{k: inputs[k] for k in keys if k in inputs}, "proprio": torch.zeros(batch, self.config.proprio_dim)}
 
     # ------------------------------------------------------------------ high-level entry
     def predict_action(
