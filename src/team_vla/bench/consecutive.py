@@ -53,13 +53,13 @@ def fixed_action(step: int) -> np.ndarray:
     return np.array([0.5 * math.cos(phase), 0.5 * math.sin(phase), z, 0.0, 0.0, 0.0, -1.0])
 
 
-def render_steps(steps: int, path: Path) -> dict[str, Any]:
-    """Render ``steps`` env steps of the fixed episode (the frames before each step's action)
-    and save them to ``path``."""
+def render_steps(steps: int, path: Path, suite: str = SUITE, task_id: int = TASK) -> dict[str, Any]:
+    """Render ``steps`` env steps of the fixed episode of ``suite``'s task ``task_id`` (the
+    frames before each step's action) and save them to ``path``."""
     from team_vla.eval.libero_env import close_env, get_task, load_init_states, make_env, reset_env
     from team_vla.eval.protocol import NOOP_ACTION, NUM_NOOP_STEPS, policy_input
 
-    task = get_task(SUITE, TASK)
+    task = get_task(suite, task_id)
     env = make_env(task)
     try:
         obs = reset_env(env, load_init_states(task)[INIT], SEED)
@@ -82,7 +82,7 @@ def render_steps(steps: int, path: Path) -> dict[str, Any]:
     return data
 
 
-def load_steps(path: Path, queries: int) -> dict[str, Any]:
+def load_steps(path: Path, queries: int, suite: str = SUITE, task_id: int = TASK) -> dict[str, Any]:
     """The episode's per-step frames for ``queries`` queries (rendered if the file lacks them;
     a file of the older query-frames-only layout, actions (N, 8, 7), is rendered again)."""
     steps = queries * STRIDE
@@ -91,7 +91,7 @@ def load_steps(path: Path, queries: int) -> dict[str, Any]:
             data = {k: f[k] for k in f.files}
         if data["actions"].ndim == 2 and len(data["agent"]) >= steps:
             return data
-    return render_steps(steps, path)
+    return render_steps(steps, path, suite, task_id)
 
 
 def _observe_step(model: Any, compressor: Any, images: list[np.ndarray]) -> float:

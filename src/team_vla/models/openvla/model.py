@@ -95,6 +95,13 @@ class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
         self.default_unnorm_key: str | None = None
 
     # ------------------------------------------------------------------ properties
+    def sequence_width(self, prompt_tokens: int | None = None) -> int:
+        """Prefill width of a prompt of ``prompt_tokens`` (default :attr:`prompt_slots`): BOS,
+        the patches, the rest of the prompt (the top of
+        :func:`team_vla.compress.buckets.default_buckets`)."""
+        visual, prompt = self._visual_and_prompt(prompt_tokens)
+        return prompt + visual
+
     def team_preset(self, name: str, **overrides: Any) -> TeamConfig:
         """The paper's preset ``name`` transferred to the original OpenVLA (not tuned on it):
         u, k and tau as published; M scaled to this model's one view (the paper's M is of

@@ -71,6 +71,18 @@ class PrismaticProperties:
 
     config: OFTConfig
     language_model: nn.Module
+    vision_backbone: nn.Module
+
+    #: prompt tokens (BOS to the closing 29871) the bucket ladder plans for: LIBERO's prompts
+    #: hold 20 to 38; a longer one runs at its own width (a compiled model's eager fallback)
+    prompt_slots: int = 64
+
+    def _visual_and_prompt(self, prompt_tokens: int | None) -> tuple[int, int]:
+        """(visual tokens of all views, prompt tokens: ``prompt_tokens`` or :attr:`prompt_slots`)."""
+        n = self.prompt_slots if prompt_tokens is None else prompt_tokens
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"prompt_tokens must be None or an integer >= 1, got {prompt_tokens!r}")
+        return self.config.num_images * self.vision_backbone.grid ** 2, n
 
     @property
     def num_backbone_layers(self) -> int:
@@ -206,6 +218,13 @@ class OpenVLAOFT(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
         self.default_unnorm_key: str | None = None
 
     # ------------------------------------------------------------------ properties
+    def sequence_width(self, prompt_tokens: int | None = None) -> int:
+        """Backbone width of a prompt of ``prompt_tokens`` (default :attr:`prompt_slots`): BOS,
+        the patches, proprio, the rest of the prompt, the action read-out slots and the stop
+        token (the top of :func:`team_vla.compress.buckets.default_buckets`)."""
+        visual, prompt = self._visual_and_prompt(prompt_tokens)
+        return prompt + visual + 2 + self.config.num_readout
+
     # ------------------------------------------------------------------ construction
     @classmethod
     def random(

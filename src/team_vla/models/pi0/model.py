@@ -170,6 +170,16 @@ class Pi0(CompressorHost, nn.Module):
     def device(self) -> torch.device:
         return self.prefix_lm.embed_tokens.weight.device
 
+    def sequence_width(self, prompt_tokens: int | None = None) -> int:
+        """Prefix width with every camera slot valid and ``prompt_tokens`` live prompt slots
+        (default all ``max_token_len``): the top of :func:`team_vla.compress.buckets.default_buckets`
+        (with masked slots dropped a prefix is narrower)."""
+        cfg = self.config
+        n = cfg.max_token_len if prompt_tokens is None else prompt_tokens
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= cfg.max_token_len:
+            raise ValueError(f"prompt_tokens must be None or an integer in [1, {cfg.max_token_len}], got {prompt_tokens!r}")
+        return cfg.num_views * cfg.vision.num_patches + n
+
     def team_preset(self, name: str, **overrides: Any) -> TeamConfig:
         """TEAM's LIBERO preset ``name`` for this model: the merge at the middle prefix layer."""
         return team_preset(name, self.num_backbone_layers, **overrides)
