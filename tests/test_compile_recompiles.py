@@ -15,6 +15,7 @@ import warnings
 import pytest
 
 import team_vla
+from team_vla.compress.base import Compressor
 from team_vla.graphs import compile_counters, eager_forward
 
 from compile_helpers import assert_same, attach, compiled_tiny, queries, result, tiny_oft
@@ -115,3 +116,38 @@ def test_compile_checks_its_mode_and_says_when_a_model_is_not_compiled() -> None
     assert model.compile_mode == "max-autotune" and model.buckets == (640,)
     team_vla.graphs.decompile(model)
     assert model.compile_mode is None
+
+
+class _Undeclared(Compressor):
+    """Overrides ``before_layer`` without saying where it acts (``before_layers`` None)."""
+
+    name = "undeclared"
+
+    def before_layer(self, layer: int, state):
+        return state
+
+
+class _Skipping(Compressor):
+    name = "skipping"
+    skip_layers = frozenset({1})
+    attention_layers = frozenset({3})
+
+
+def test_the_plan_splits_at_every_hook_layer() -> None:
+    from team_vla.compress.segments import plan_layers
+
+    assert _Undeclared().before_layers is None and _Undeclared().hook_layers is None
+    assert plan_layers(_Undeclared(), 4).runs == ((0, 1), (1, 2), (2, 3), (3, 4))  # safe: a run per layer
+    plan = plan_layers(_Skipping(), 6)
+    assert plan.runs == ((0, 1), (2, 3), (4, 6)) and plan.skipped == (1,) and plan.eager == (3,)
+    assert _Skipping().hook_layers == frozenset({1, 3})
+
+
+def test_an_undeclared_before_layer_still_runs_before_every_layer(model) -> None:
+    q = queries(model, 1)[0]
+    team_vla.compress(model, _Undeclared())
+    with eager_forward(model):
+        eager = [result(model, q)]
+    out = [result(model, q)]
+    assert_same(out, eager)
+    assert {(a, b) for a, b, _, _ in model._graphs.met} == {(0, 1), (1, 2), (2, 3), (3, 4)}
