@@ -151,3 +151,12 @@ def test_an_undeclared_before_layer_still_runs_before_every_layer(model) -> None
     out = [result(model, q)]
     assert_same(out, eager)
     assert {(a, b) for a, b, _, _ in model._graphs.met} == {(0, 1), (1, 2), (2, 3), (3, 4)}
+
+
+def test_warmup_on_a_suites_examples_compiles_only_what_they_meet(model) -> None:
+    attach(model, "team")
+    report = model.warmup(queries(model, 2), every_bucket=False)
+    assert report["widths"] == sorted({w for _, _, w, _ in model._graphs.met}) and report["widths"]
+    attach(model, "vla_cache")  # a temporal method: the warm-up queries leave no episode behind
+    model.warmup(queries(model, 1), every_bucket=False)
+    assert not model.compressor.holds_episode_state

@@ -47,14 +47,18 @@ class CompressorHost:
         """The ``team_vla.compile`` mode, or None when the model runs eagerly."""
         return None if self._graphs is None else self._graphs.mode
 
-    def warmup(self, example: Any = None, *, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-        """Compile the graphs the buckets need (a compiled model only): one forward on
-        ``example`` (a dict of ``forward_tokens`` inputs; None: a synthetic query), then every
-        layer run of the attached method at every bucket width. ``progress(msg)`` is called
-        per graph; returns ``{"graphs": int, "seconds": float, "widths": [int, ...]}``."""
+    def warmup(
+        self, example: Any = None, *, progress: Callable[[str], None] | None = None, every_bucket: bool = True
+    ) -> dict[str, Any]:
+        """Compile the graphs the buckets need (a compiled model only): a forward on ``example``
+        (a dict of ``forward_tokens`` inputs or a list of them; None: a synthetic query), then,
+        with ``every_bucket``, every layer run of the attached method at every bucket width
+        (False: only what the examples met). Resets the method's episode state afterwards.
+        ``progress(msg)`` is called per graph; returns ``{"graphs": int, "seconds": float,
+        "widths": [int, ...]}`` (the widths compiled)."""
         if self._graphs is None:
             raise RuntimeError(f"{type(self).__name__}.warmup needs a compiled model: call team_vla.compile(model) first")
-        return self._graphs.warmup(example, progress)
+        return self._graphs.warmup(example, progress, every_bucket)
 
     def run_graph(self, name: str, module: Callable[..., Any], *args: Any) -> Any:
         """``module(*args)``: through its compiled graph ``name`` when the model is compiled."""

@@ -116,27 +116,33 @@ class ModelGraphs:
         return graph
 
     # ------------------------------------------------------------------ warm-up
-    def warmup(self, example: Any = None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-        """Compile what a suite meets: one forward on ``example`` (the model's forward inputs,
-        a dict; None: the model's own synthetic example) for the modules, then every run of
-        the plan at every bucket width (batch of the example)."""
+    def warmup(
+        self, example: Any = None, progress: Callable[[str], None] | None = None, every_bucket: bool = True
+    ) -> dict[str, Any]:
+        """Compile what a suite meets: a forward on ``example`` (a dict of the model's forward
+        inputs, or a list of them, e.g. a suite's first frames; None: the model's synthetic
+        example) for the modules and the runs they meet, then, with ``every_bucket``, every
+        run of the plan at every bucket width (batch of the first example). The method's
+        episode state is reset afterwards (the warm-up queries are no episode)."""
         say = progress or (lambda msg: None)
         t0 = time.perf_counter()
         before = self._entries()
-        inputs = self.model.warmup_example() if example is None else example
-        say("forward on the example (towers, projector, head, the runs it meets)")
-        self.model.forward_tokens(**inputs)  # also sets the layers a method acts at (FastV's activity)
-        batch = next(v for v in inputs.values() if isinstance(v, torch.Tensor)).shape[0]
+        examples = [self.model.warmup_example()] if example is None else [example] if isinstance(example, dict) else list(example)
+        for n, inputs in enumerate(examples):
+            say(f"forward {n + 1}/{len(examples)} (towers, projector, head, the runs it meets)")
+            self.model.forward_tokens(**inputs)  # also sets the layers a method acts at (FastV's activity)
+        batch = next(v for v in examples[0].values() if isinstance(v, torch.Tensor)).shape[0]
         keep_kv = bool(getattr(self.backbone, "causal", False))  # the prefill of an autoregressive model keeps its K/V
-        widths = list(self.model.buckets or ())
+        widths = list(self.model.buckets or ()) if every_bucket else sorted({w for _, _, w, _ in self.met})
         with torch.inference_mode():
-            for start, end in self.plan.runs:
+            for start, end in self.plan.runs if every_bucket else ():
                 for width in widths:
                     graph = self.span(start, end, batch, width, keep_kv)
                     if graph is None:
                         continue
                     say(f"layers {start}..{end - 1} at width {width}")
                     graph(*self.backbone.span_example(width, batch))
+        self.model.reset()
         return {"graphs": self._entries() - before, "seconds": time.perf_counter() - t0, "widths": widths}
 
     def _entries(self) -> int:
