@@ -60,6 +60,11 @@ class CompressorHost:
             raise RuntimeError(f"{type(self).__name__}.warmup needs a compiled model: call team_vla.compile(model) first")
         return self._graphs.warmup(example, progress, every_bucket)
 
+    def begin_graphs(self) -> None:
+        """Called at the start of every forward: a compiled model starts a new graph step."""
+        if self._graphs is not None:
+            self._graphs.begin_forward()
+
     def run_graph(self, name: str, module: Callable[..., Any], *args: Any) -> Any:
         """``module(*args)``: through its compiled graph ``name`` when the model is compiled."""
         return module(*args) if self._graphs is None else self._graphs.run(name, module, *args)

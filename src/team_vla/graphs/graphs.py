@@ -81,6 +81,12 @@ class ModelGraphs:
         self.met = set()
 
     # ------------------------------------------------------------------ calls
+    def begin_forward(self) -> None:
+        """A new forward starts: under "reduce-overhead" (CUDA graphs) the outputs of the last
+        one may be overwritten from here on (what cudagraph trees call a new step)."""
+        if self.mode == "reduce-overhead" and self.backend == "inductor":
+            torch.compiler.cudagraph_mark_step_begin()
+
     def run(self, name: str, module: Callable[..., Any], *args: Any) -> Any:
         """``module(*args)`` through its graph."""
         graph = self._modules.get(name)

@@ -192,6 +192,7 @@ class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
             self._compressor.name if self._compressor.needs_instruction_roles else None,
         )
         timing = CompressionStats()
+        self.begin_graphs()
         norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
         frames = frames_from_pixel_values(pixel_values.to(dev), norms) if self._compressor.needs_frames else None
         pixel_values = pixel_values.to(device=dev, dtype=dtype)

@@ -310,6 +310,7 @@ class OpenVLAOFT(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
             "the official prompt 'In: What action should the robot take to {task}?\\nOut:'",
         )
         timing = CompressionStats()
+        self.begin_graphs()
         norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
         # only a method that compares frames reads them; recovered before any cast to bf16
         frames = frames_from_pixel_values(pixel_values.to(dev), norms) if self._compressor.needs_frames else None
