@@ -235,14 +235,29 @@ def register(sub: Any) -> None:
     p.add_argument("--config", default="full", help="full (7B shape, default) or tiny")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N")
     p.add_argument("--dtype", default=None, help="bfloat16 (full default), float32 (tiny default), float16")
-    p.add_argument("--repeats", type=int, default=5, help="timed rounds (default 5)")
+    p.add_argument("--repeats", type=int, default=5, help="timed rounds (default 5; with --compile the timed rounds "
+                   "are the episode's --queries)")
     p.add_argument("--warmup", type=int, default=1, help="untimed rounds first (default 1)")
     p.add_argument("--fallback-layers", type=int, default=None, help="decoder layers of the no-bf16 CPU fallback (4)")
     p.add_argument("--truncate-layers", type=int, default=None,
                    help="time the 7B width with only N decoder layers (labelled [TRUNCATED]; saves time)")
     p.add_argument("--model", default="oft", help="oft (default) or openvla (the original OpenVLA: prefill and "
                    "decode timed apart; float32 at the 7B width with --fallback-layers layers, default 4)")
-    p.add_argument("--out", required=True, help="folder for bench.md, bench.json and the Figure 5 PNG")
+    p.add_argument("--out", required=True, help="folder for bench.md, bench.json and the Figure 5 PNG "
+                   "(with --compile: compile_bench.md, compile_bench.json)")
+    from team_vla.cli.common import add_compile_argument
+
+    add_compile_argument(p, "and time it beside the eager model: the full model, TEAM (paper budget) and each "
+                         "--methods peer, eager and compiled, over a real LIBERO episode's queries (recompiles "
+                         "counted); --methods defaults to team")
+    p.add_argument("--queries", type=int, default=None,
+                   help="with --compile: timed queries of the LIBERO episode, 1..200 (default 20)")
+    p.add_argument("--frames", default=None, metavar="NPZ",
+                   help="with --compile: the episode's env-step frames (rendered from LIBERO and saved here if missing; "
+                   "default OUT/libero_steps.npz)")
+    p.add_argument("--no-ladder-warmup", action="store_true",
+                   help="with --compile: leave out model.warmup (the cold pass over the episode compiles the "
+                   "graphs it meets; saves minutes at the 7B width)")
     p.set_defaults(func=cmd_bench)
 
 
@@ -250,11 +265,16 @@ def command_line(args: argparse.Namespace) -> str:
     parts = ["team-vla", "bench", "--config", args.config, "--device", args.device]
     if getattr(args, "model", "oft") != "oft":
         parts[2:2] = ["--model", args.model]
-    for flag, value in (("--methods", args.methods), ("--dtype", args.dtype), ("--repeats", args.repeats),
+    repeats = None if getattr(args, "compile", None) else args.repeats  # --compile times --queries instead
+    for flag, value in (("--methods", args.methods), ("--dtype", args.dtype), ("--repeats", repeats),
                         ("--warmup", args.warmup), ("--fallback-layers", args.fallback_layers),
-                        ("--truncate-layers", args.truncate_layers)):
+                        ("--truncate-layers", args.truncate_layers), ("--compile", getattr(args, "compile", None)),
+                        ("--queries", getattr(args, "queries", None)), ("--frames", getattr(args, "frames", None)),
+                        ("--buckets", getattr(args, "buckets", None))):
         if value is not None:
             parts += [flag, str(value)]
+    if getattr(args, "no_ladder_warmup", False):
+        parts.append("--no-ladder-warmup")
     return " ".join(parts + ["--out", str(args.out)])
 
 
@@ -279,6 +299,29 @@ def bench_openvla(args: argparse.Namespace, methods: list[str] | None) -> int:
     path.write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=2))
     print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+def bench_compiled(args: argparse.Namespace, methods: list[str] | None) -> int:
+    """``--compile MODE``: :func:`team_vla.bench.compiled.run_compile_bench`, markdown + JSON out."""
+    from team_vla.bench.compiled import DEFAULT_QUERIES, compile_specs, run_compile_bench, write_compile_bench
+    from team_vla.bench.output import out_dir
+    from team_vla.cli.common import int_in, log, parse_buckets
+
+    queries = int_in("--queries", args.queries if args.queries is not None else DEFAULT_QUERIES, 1, 200)
+    compile_specs(methods, 32)  # bad names fail before the model is built
+    buckets = parse_buckets(args)
+    out = out_dir(args.out)
+    frames = Path(args.frames).expanduser() if args.frames is not None else out / "libero_steps.npz"
+    if frames.is_dir():
+        raise ValueError(f"--frames {frames}: a folder; expected an .npz file path")
+    result = run_compile_bench(mode=args.compile, config=args.config, device=args.device, dtype=args.dtype,
+                               methods=methods, queries=queries, warmup=args.warmup, frames=frames,
+                               fallback_layers=args.fallback_layers, truncate_layers=args.truncate_layers,
+                               ladder_warmup=not args.no_ladder_warmup, buckets=buckets, log=log)
+    files = write_compile_bench(result, out, command_line(args))
+    print(Path(files["markdown"]).read_text(), end="")
+    print("wrote " + ", ".join(files.values()), file=sys.stderr)
     return 0
 
 
@@ -310,8 +353,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
     model = getattr(args, "model", "oft")
     if model not in ("oft", "openvla"):
         raise ValueError(f"--model {model!r}: expected oft or openvla")
+    compile_mode = getattr(args, "compile", None)
+    if compile_mode is None:
+        for flag, value in (("--queries", getattr(args, "queries", None)), ("--frames", getattr(args, "frames", None)),
+                            ("--no-ladder-warmup", getattr(args, "no_ladder_warmup", False) or None),
+                            ("--buckets", getattr(args, "buckets", None))):
+            if value is not None:
+                raise ValueError(f"{flag} applies with --compile")
+    elif model != "oft":
+        raise ValueError(f"--compile applies to --model oft (got --model {model})")
     if model == "openvla":
         return bench_openvla(args, methods)
+    if compile_mode is not None:
+        return bench_compiled(args, methods)
     select_specs(methods)  # bad names fail before the model is built
     out = out_dir(args.out)
     result = run_bench(config=args.config, device=args.device, dtype=args.dtype, methods=methods, repeats=args.repeats,

@@ -19,6 +19,8 @@ EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 DEFAULT_DB = "team-vla-results.sqlite"
 PRESETS = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+#: ``--compile`` modes (``team_vla.compile``'s ``mode``); the flag absent = eager
+COMPILE_MODES = ("default", "max-autotune", "reduce-overhead")
 
 
 class CliError(Exception):
@@ -115,6 +117,36 @@ def check_method_args(args: argparse.Namespace) -> dict[str, Any]:
         if args.preset not in PRESETS:
             raise CliError(f"--preset {args.preset!r}: expected one of {', '.join(PRESETS)}")
     return options
+
+
+def add_compile_argument(parser: argparse.ArgumentParser, where: str) -> None:
+    """``--compile [MODE]`` (eval, serve, bench): absent = eager, bare = ``default``; argparse
+    refuses any other value, listing the allowed ones."""
+    parser.add_argument(
+        "--compile", nargs="?", const="default", default=None, choices=COMPILE_MODES, metavar="MODE",
+        help=f"torch.compile the model ({', '.join(COMPILE_MODES)}; bare --compile = default; absent: eager) "
+        f"{where}",
+    )
+    parser.add_argument(
+        "--buckets", default=None, metavar="W,W,...",
+        help="with --compile: the sequence widths the layer graphs compile at, increasing (e.g. 64,128,256,640; "
+        "default: the model's default ladder); a wider sequence runs eagerly",
+    )
+
+
+def parse_buckets(args: argparse.Namespace) -> tuple[int, ...] | None:
+    """``--buckets`` as a checked ladder (None: the default); it needs ``--compile``."""
+    text = getattr(args, "buckets", None)
+    if text is None:
+        return None
+    if getattr(args, "compile", None) is None:
+        raise CliError("--buckets applies with --compile")
+    from team_vla.compress.layout import check_buckets
+
+    try:
+        return check_buckets(tuple(int(p) for p in text.split(",")))
+    except ValueError:
+        raise CliError(f"--buckets {text!r}: expected increasing positive integers like 64,128,256,640") from None
 
 
 def int_in(name: str, value: int, low: int, high: int | None = None) -> int:

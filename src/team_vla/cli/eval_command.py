@@ -6,7 +6,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from team_vla.cli.common import DEFAULT_DB, PROG, CliError, check_device, check_method_args, int_in, log
+from team_vla.cli.common import DEFAULT_DB, PROG, CliError, add_compile_argument, check_device, check_method_args
+from team_vla.cli.common import int_in, log, parse_buckets
 from team_vla.cli.common import parse_shard, parse_tasks
 from team_vla.eval.protocol import DEFAULT_SEED, NUM_INIT_STATES, SUITES
 
@@ -65,6 +66,7 @@ def register(sub: Any) -> None:
     ev.add_argument("--dtype", default=None, help="bfloat16 (checkpoint default), float32 (random default), float16")
     ev.add_argument("--unnorm-key", default=None, help="action statistics key (default: <suite>_no_noops)")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_compile_argument(ev, "and warm it up before the first episode; the mode is part of the run key")
     from team_vla.eval.distributed import add_ray_arguments
 
     add_ray_arguments(ev)  # --ray, --workers, --cpus-per-worker, --gpus-per-worker (docs/ray.md)
@@ -116,6 +118,7 @@ def validate_eval_args(args: argparse.Namespace) -> Any:
         int_in("--max-steps", args.max_steps, 1, spec.max_steps)
     int_in("--seed", args.seed, 0, 2**31 - 1)
     args.options = check_method_args(args)
+    args.bucket_ladder = parse_buckets(args)
     if args.checkpoint is not None:
         folder = Path(args.checkpoint).expanduser()
         if not folder.exists():
@@ -218,6 +221,9 @@ def eval_here(args: argparse.Namespace, plan: Any) -> Any:
                 dtype=args.dtype,
                 tokenizer=args.tokenizer,
                 pi0_options=args.pi0_options,
+                compile=getattr(args, "compile", None),
+                progress=log,
+                buckets=getattr(args, "bucket_ladder", None),
             )
         else:
             policy = build_policy(
@@ -231,6 +237,9 @@ def eval_here(args: argparse.Namespace, plan: Any) -> Any:
                 device=args.device,
                 dtype=args.dtype,
                 unnorm_key=args.unnorm_key,
+                compile=getattr(args, "compile", None),
+                progress=log,
+                buckets=getattr(args, "bucket_ladder", None),
             )
         with deferred_interrupts():  # Ctrl-C / SIGTERM stop at the next safe point
             return run_eval(

@@ -739,7 +739,8 @@ def policy_factory(args: argparse.Namespace, suite: str) -> Callable[[], Any] | 
             build_pi0_policy, suite=suite, model=None if args.model == "oft" else args.model,
             checkpoint=args.checkpoint, random_model=args.random_model, method=args.method, preset=args.preset,
             options=args.options, device=args.device, dtype=args.dtype, tokenizer=args.tokenizer,
-            pi0_options=getattr(args, "pi0_options", None),
+            pi0_options=getattr(args, "pi0_options", None), compile=getattr(args, "compile", None),
+            buckets=getattr(args, "bucket_ladder", None),
         )
     from team_vla.eval.policy import build_policy, prismatic_family
 
@@ -747,6 +748,7 @@ def policy_factory(args: argparse.Namespace, suite: str) -> Callable[[], Any] | 
         build_policy, family=prismatic_family(args.model, args.random_model), suite=suite,
         checkpoint=args.checkpoint, random_model=args.random_model, method=args.method,
         preset=args.preset, options=args.options, device=args.device, dtype=args.dtype, unnorm_key=args.unnorm_key,
+        compile=getattr(args, "compile", None), buckets=getattr(args, "bucket_ladder", None),
     )
 
 

@@ -16,12 +16,14 @@ harnesses (``pi0-libero.md``), so the rest of the evaluation (store, report) is 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from team_vla.eval.compiled import compile_and_warm_up, compile_tag
 from team_vla.eval.policy import (
     PolicyInfo,
     QueryResult,
@@ -35,6 +37,8 @@ from team_vla.eval.policy import (
 from team_vla.eval.protocol import ACTION_DIM, PolicyInput, check_chunk
 
 __all__ = ["RANDOM_PI0_MODELS", "PI0_MODELS", "REPLAN_STEPS", "Pi0Policy", "build_pi0_policy", "pi0_action_transform"]
+
+log = logging.getLogger(__name__)
 
 #: ``--random-model`` names (random weights, nothing to download)
 RANDOM_PI0_MODELS = ("pi0-tiny", "pi05-tiny")
@@ -59,6 +63,7 @@ class Pi0Policy:
 
     def __init__(self, model: Any, info: PolicyInfo, replan_steps: int = REPLAN_STEPS) -> None:
         self.model, self.info, self.replan_steps = model, info, replan_steps
+        self.warmup: dict[str, Any] | None = None  # the compiled model's warm-up (None: eager)
 
     def reset(self) -> None:
         self.model.reset()
@@ -88,13 +93,17 @@ def build_pi0_policy(
     model_seed: int = 0,
     tokenizer: str | Path | None = None,
     pi0_options: dict[str, Any] | None = None,
+    compile: str | None = None,
+    progress: Callable[[str], None] | None = None,
+    buckets: Sequence[int] | None = None,
 ) -> Pi0Policy:
     """Load a pi0 / pi0.5 folder (or a random tiny one), attach the method, wrap it.
 
     ``method`` is any registered name with its ``options``; TEAM's ``preset`` defaults to the
     suite's own, with pi0's merge layer (9 of 18). ``pi0_options`` override the checkpoint's
     conventions (``delta_actions``, ``state_in_prompt``, ``prompt_state_dims``); the
-    conventions in force are part of the model id, hence of the run key.
+    conventions in force are part of the model id, hence of the run key. ``compile``,
+    ``progress`` and ``buckets``: as :func:`~team_vla.eval.policy.build_policy` (compiled and warmed up here).
     """
     import torch
 
@@ -139,5 +148,9 @@ def build_pi0_policy(
         raise FileNotFoundError(net._norm_stats_error)
     label = net.conventions.label(overridden=bool(net.convention_overrides))
     family = "pi05" if net.config.is_pi05 else "pi0"  # the run records which model it priced (report FLOPs)
-    info = PolicyInfo(f"{model_id}[{family};{label}]", method, preset, config_dict, str(device), dtype)
-    return Pi0Policy(net, info)
+    warm = compile_and_warm_up(net, compile, progress or log.info, buckets)
+    info = PolicyInfo(f"{model_id}[{family};{label}]{compile_tag(compile)}", method, preset, config_dict, str(device),
+                      dtype, compile)
+    policy = Pi0Policy(net, info)
+    policy.warmup = warm
+    return policy

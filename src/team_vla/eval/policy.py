@@ -15,10 +15,11 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Protocol
+from typing import Any, Callable, Iterable, Protocol, Sequence
 
 import numpy as np
 
+from team_vla.eval.compiled import compile_and_warm_up, compile_tag
 from team_vla.eval.protocol import PolicyInput, check_chunk
 
 log = logging.getLogger(__name__)
@@ -73,6 +74,7 @@ class PolicyInfo:
     config: dict[str, Any]  # the method's full options (``dataclasses.asdict``), {} for none
     device: str
     dtype: str
+    compile: str | None = None  # the ``--compile`` mode (None: eager); the model id carries it too
 
     @property
     def config_json(self) -> str:
@@ -130,6 +132,8 @@ class OFTPolicy:
         self.model = model
         self.unnorm_key = unnorm_key
         self.info = info
+        #: the compiled model's warm-up (``compile_and_warm_up``'s report), None when eager
+        self.warmup: dict[str, Any] | None = None
 
     def reset(self) -> None:
         compressor = getattr(self.model, "compressor", None)
@@ -305,6 +309,9 @@ def build_policy(
     unnorm_key: str | None = None,
     random_layers: int | None = None,
     family: str = "oft",
+    compile: str | None = None,
+    progress: Callable[[str], None] | None = None,
+    buckets: Sequence[int] | None = None,
 ) -> OFTPolicy:
     """Load (or build) the model, attach the method, and wrap it as a policy.
 
@@ -320,6 +327,10 @@ def build_policy(
     model id, so such runs never mix with the plain preset's. ``family="openvla"``: the
     original OpenVLA (``random_model="openvla-tiny"``), its model id tagged ``[openvla]`` and
     TEAM's preset from ``OpenVLA.team_preset`` (M scaled to one view, read-out guides).
+    ``compile`` (a ``--compile`` mode; None: eager) compiles the model with the method
+    attached (its layer graphs at the widths ``buckets``, None: the model's default ladder)
+    and warms its graphs up before returning, saying each step through ``progress``
+    (default: this module's logger); the mode joins the model id.
     """
     import team_vla
     from team_vla.compress.api import backbone_depth
@@ -373,6 +384,9 @@ def build_policy(
         model.resolve_unnorm_key(key)  # ValueError naming the available keys
     if key != default_key:
         model_id += f"[unnorm={key}]"  # other statistics, other actions: another run
-    info = PolicyInfo(model_id, method, preset, config_dict, str(device), dtype)
-    return (OpenVLAPolicy if openvla else OFTPolicy)(model, key, info)
+    warm = compile_and_warm_up(model, compile, progress or log.info, buckets)
+    info = PolicyInfo(model_id + compile_tag(compile), method, preset, config_dict, str(device), dtype, compile)
+    policy = (OpenVLAPolicy if openvla else OFTPolicy)(model, key, info)
+    policy.warmup = warm
+    return policy
 

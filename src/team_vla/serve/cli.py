@@ -85,12 +85,16 @@ def register(sub: Any) -> None:
                    help=f"a request body must arrive within this, else 408 (default {L.DEFAULT_BODY_TIMEOUT_S:g})")
     p.add_argument("--drain-s", type=float, default=L.DEFAULT_DRAIN_S,
                    help=f"after SIGTERM, longest wait for requests in flight (default {L.DEFAULT_DRAIN_S:g})")
+    from team_vla.cli.common import add_compile_argument
+
+    add_compile_argument(p, "and warm its graphs up before listening (progress and time on stderr; /info names the "
+                         "mode)")
     p.set_defaults(func=cmd_serve)
 
 
 def validate_serve_args(args: argparse.Namespace) -> Any:
     """Check everything cheap before a model is loaded; returns the ServeOptions."""
-    from team_vla.cli.common import CliError, check_device, check_method_args
+    from team_vla.cli.common import CliError, check_device, check_method_args, parse_buckets
     from team_vla.eval.policy import RANDOM_MODELS, RANDOM_OPENVLA_MODELS, prismatic_family
     from team_vla.eval.protocol import SUITES
     from team_vla.serve.server import ServeOptions, read_token
@@ -149,6 +153,7 @@ def validate_serve_args(args: argparse.Namespace) -> Any:
         max_queue=args.max_queue, request_timeout_s=args.request_timeout_s, max_episodes=args.max_episodes,
         state_bytes=int(args.state_mb * 2**20), state_ttl_s=args.state_ttl_s, workers=args.workers,
         header_timeout_s=args.header_timeout_s, body_timeout_s=args.body_timeout_s, drain_s=args.drain_s,
+        compile=getattr(args, "compile", None), buckets=parse_buckets(args),
     )
 
 

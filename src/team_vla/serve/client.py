@@ -241,6 +241,9 @@ def check_eval_server_args(args: Any) -> None:
         raise CliError("--dtype does not apply with --server: the server's dtype is used")
     if args.device != "cpu":
         raise CliError("--device does not apply with --server: the model runs on the server's device")
+    if getattr(args, "compile", None) is not None:
+        raise CliError(f"--compile does not apply with --server: start the server with 'team-vla serve --compile "
+                       f"{args.compile}' (its /info names the mode)")
     for url in getattr(args, "servers", None) or [args.server]:
         parts = urlsplit(url if "://" in url else f"http://{url}")
         if parts.scheme not in ("http", "https") or not parts.hostname:

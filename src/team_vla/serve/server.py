@@ -73,10 +73,13 @@ class ServeOptions:
     header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S
     body_timeout_s: float = DEFAULT_BODY_TIMEOUT_S
     drain_s: float = DEFAULT_DRAIN_S
+    compile: str | None = None  # a ``--compile`` mode (None: eager); warmed up before listening
+    buckets: tuple[int, ...] | None = None  # the compiled graphs' widths (``--buckets``; None: the default ladder)
 
 
-def load_policy(opts: ServeOptions) -> Any:
-    """The model with its method attached: the one place that maps method options to a model."""
+def load_policy(opts: ServeOptions, say: Any = None) -> Any:
+    """The model with its method attached (compiled and warmed up with ``--compile``, each
+    step told to ``say``): the one place that maps method options to a model."""
     from team_vla.eval.policy import build_policy
 
     return build_policy(
@@ -89,6 +92,9 @@ def load_policy(opts: ServeOptions) -> Any:
         options=opts.options,
         device=opts.device,
         dtype=opts.dtype,
+        compile=opts.compile,
+        progress=say,
+        buckets=opts.buckets,
     )
 
 
@@ -109,6 +115,8 @@ def server_info(policy: Any, engine: Any, opts: ServeOptions) -> dict[str, Any]:
         "config": policy.info.config,
         "device": policy.info.device,
         "dtype": policy.info.dtype,
+        "compile": policy.info.compile,  # the --compile mode, None when eager
+        "compile_warmup": _warmup_info(getattr(policy, "warmup", None)),
         "unnorm_keys": engine.unnorm_keys,
         "default_unnorm_key": engine.default_unnorm_key,
         "num_images": int(cfg.num_images),
@@ -125,6 +133,13 @@ def server_info(policy: Any, engine: Any, opts: ServeOptions) -> dict[str, Any]:
         # the method compares with env-step frames between queries: a client posts them to /observe
         "needs_step_frames": bool(getattr(policy.model.compressor, "needs_step_frames", False)),
     }
+
+
+def _warmup_info(report: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The start-up warm-up of a compiled model as ``/info`` shows it (JSON values only)."""
+    if report is None:
+        return None
+    return {k: report[k] for k in ("graphs", "seconds", "widths", "buckets", "total_s") if k in report}
 
 
 def _ignore(signum: int, frame: Any) -> None:
@@ -225,7 +240,7 @@ def serve(opts: ServeOptions, log: Any = None) -> int:
     from team_vla.serve.prepare import Preparer
 
     say = log or (lambda m: print(m, file=sys.stderr, flush=True))
-    policy = load_policy(opts)
+    policy = load_policy(opts, say)
     sessions = Sessions(policy.model.compressor, opts.max_episodes, opts.state_bytes, opts.state_ttl_s)
     engine = Engine(policy.model, opts.unnorm_key or policy.unnorm_key, sessions)
     preparer = Preparer(policy.model, opts.image_mode, opts.max_prompt_tokens)
@@ -243,6 +258,7 @@ def serve(opts: ServeOptions, log: Any = None) -> int:
         f"team-vla serve: {policy.info.model_id}, method {policy.info.method}, {policy.info.dtype} on "
         f"{policy.info.device}, max batch {opts.max_batch}, max wait {opts.max_wait_ms:g} ms, "
         f"image mode {opts.image_mode}{', token required' if opts.token else ''}"
+        + (f", compiled ({opts.compile})" if opts.compile else ", eager")
     )
     print(f"team-vla serve: listening on http://{shown}:{port}", flush=True)
     config = uvicorn.Config(
