@@ -20,6 +20,8 @@ import torch
 from team_vla.compress.segments import LayerPlan, plan_layers
 from team_vla.graphs.counters import cache_entries, register_graph_code
 
+#: entries (shapes) one graph function may compile: a ladder's rungs times a few batch sizes
+RECOMPILE_LIMIT = 256
 MODES = ("default", "max-autotune", "reduce-overhead")
 
 
@@ -36,28 +38,16 @@ def graph_function(
     ``name``; returns the compiled function and that code object (its dynamo cache)."""
     code = fn.__code__.replace(co_name=name, co_qualname=name)
     register_graph_code(code)
+    # dynamo keeps 8 entries per code object by default, and with fullgraph=True the 9th shape
+    # is a hard error: a layer run meets one entry per bucket width and batch size, pi0's
+    # denoising step one per combination of its prefix layers' widths
+    dynamo_config = torch._dynamo.config
+    dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, RECOMPILE_LIMIT)
+    dynamo_config.accumulated_recompile_limit = max(dynamo_config.accumulated_recompile_limit, 4 * RECOMPILE_LIMIT)
     fresh = types.FunctionType(code, fn.__globals__, name, fn.__defaults__, fn.__closure__)
     if backend == "inductor":
         return torch.compile(fresh, fullgraph=True, mode=mode, dynamic=dynamic), code
     return torch.compile(fresh, fullgraph=True, dynamic=dynamic, backend=backend), code
-
-
-#: batch sizes a layer run's cache keeps room for at every bucket width (a server's --max-batch 8)
-BATCH_SIZES_KEPT = 8
-
-
-def room_for_the_ladder(widths: int) -> None:
-    """Let every graph function hold one compiled entry per bucket width and batch size.
-
-    A layer run compiles once per width of the ladder; dynamo's default limit of 8 entries
-    per code object made a warm-up over a ladder of more than 8 widths fail at the 9th
-    (``FailOnRecompileLimitHit`` under ``fullgraph=True``). The limits are only raised."""
-    import torch._dynamo
-
-    config = torch._dynamo.config
-    needed = max(1, widths) * BATCH_SIZES_KEPT
-    config.recompile_limit = max(config.recompile_limit, needed)
-    config.accumulated_recompile_limit = max(config.accumulated_recompile_limit, needed)
 
 
 class ModelGraphs:
@@ -79,7 +69,6 @@ class ModelGraphs:
         #: attached method was attached (what ``team-vla bench`` counts the buckets met from)
         self.met: set[tuple[int, int, int, int]] = set()
         backbone.span_runner = self.span
-        room_for_the_ladder(len(model.buckets or ()))
 
     @property
     def plan(self) -> LayerPlan:
@@ -157,7 +146,8 @@ class ModelGraphs:
             say(f"forward {n + 1}/{len(examples)} (towers, projector, head, the runs it meets)")
             self.model.forward_tokens(**inputs)  # also sets the layers a method acts at (FastV's activity)
         batch = next(v for v in examples[0].values() if isinstance(v, torch.Tensor)).shape[0]
-        keep_kv = bool(getattr(self.backbone, "causal", False))  # the prefill of an autoregressive model keeps its K/V
+        # the prefill of an autoregressive model keeps its K/V, and so does pi0's prefix (keeps_kv)
+        keep_kv = bool(getattr(self.backbone, "keeps_kv", getattr(self.backbone, "causal", False)))
         widths = list(self.model.buckets or ()) if every_bucket else sorted({w for _, _, w, _ in self.met})
         with torch.inference_mode():
             for start, end in self.plan.runs if every_bucket else ():

@@ -21,6 +21,7 @@ The maths, as openpi's patched ``modeling_gemma`` runs it (golden README):
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Callable
 
 import torch
 from torch import Tensor, nn
@@ -185,8 +186,25 @@ def key_mask(valid: Tensor, bias: Tensor | None, dtype: torch.dtype, padded: boo
     return additive.masked_fill_(~valid[:, None, None, :], torch.finfo(dtype).min)
 
 
+#: a hook-free run of prefix layers on plain tensors: (hidden, cos, sin, key mask) -> (hidden,
+#: per-layer (key, value)); the last layer of the prefix computes its K/V only
+SpanFunction = Callable[[Tensor, Tensor, Tensor, Tensor], "tuple[Tensor, tuple[tuple[Tensor, Tensor], ...]]"]
+
+
+def span_mask(valid: Tensor, bias: Tensor | None, dtype: torch.dtype) -> Tensor:
+    """:func:`key_mask` as a compiled run takes it: always a tensor (one graph per width),
+    admitting every key where the eager path passes no mask (the same result)."""
+    return key_mask(valid, bias, dtype, padded=True)  # type: ignore[return-value]
+
+
 class PrefixGemma(nn.Module):
     """PaliGemma's ``language_model``: embeddings, layers, final norm (names as in openpi)."""
+
+    #: set by ``team_vla.compile``: ``(start, end, batch, width, keep_kv) -> graph | None``, the
+    #: compiled :meth:`span_function` of a hook-free run of layers (None: run it eagerly)
+    span_runner: Callable[[int, int, int, int, bool], "SpanFunction | None"] | None = None
+    #: every prefix layer's K/V leave the prefix (the action expert reads them)
+    keeps_kv = True
 
     def __init__(self, cfg: GemmaConfig) -> None:
         super().__init__()
@@ -245,10 +263,66 @@ class PrefixGemma(nn.Module):
             x = _residual(x, layer.mlp(h), None)
             return replace(state, hidden=x), probs, False
 
-        state = run_layers(state, compressor, len(self.layers), step, layer_stats, "prefix")
+        runner = self.span_runner
+        span_masks = WhenReplaced(lambda layout, bias: span_mask(layout.valid, bias, dtype))
+
+        def span(start: int, end: int, state: SequenceState) -> SequenceState | None:
+            """Layers start..end-1 through the compiled model's graph, or None (eager)."""
+            assert runner is not None
+            graph = None if need_hidden else runner(start, end, state.hidden.shape[0], state.hidden.shape[1], True)
+            if graph is None:
+                return None
+            cos, sin = rope(state.position_ids)
+            bias = state.attention_bias
+            hidden, kvs = graph(state.hidden, cos, sin, span_masks(state.layout, bias))
+            lengths = layer_lengths(state.layout)
+            for i, (k, v) in zip(range(start, end), kvs):  # no hook inside: every layer sees the same lengths
+                compressor.stats.append_layer("seq_len_per_layer", lengths)
+                compressor.stats.append_layer("kv_len_per_layer", lengths)
+                compressor.stats.append_layer("mlp_len_per_layer", [0] * state.layout.batch_size if i == last else lengths)
+                kv.append(PrefixKV(k, v, valid(state.layout), bias))
+            return replace(state, hidden=hidden)
+
+        state = run_layers(
+            state, compressor, len(self.layers), step, layer_stats, "prefix", span if runner is not None else None
+        )
         if need_hidden:
             state = replace(state, hidden=self.norm(state.hidden)[0])
         return state, kv
+
+    def span_example(self, width: int, batch: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Inputs of :meth:`span_function` at ``width`` (zeros, positions 0..width-1, no padding):
+        what ``model.warmup`` compiles each run at."""
+        cfg, weight = self.cfg, self.embed_tokens.weight
+        hidden = torch.zeros(batch, width, cfg.width, dtype=weight.dtype, device=weight.device)
+        positions = torch.arange(width, device=weight.device).expand(batch, width)
+        cos, sin = rope_cos_sin(positions, cfg.head_dim, cfg.rope_theta, weight.dtype)
+        valid = torch.ones(batch, width, dtype=torch.bool, device=weight.device)
+        return hidden, cos, sin, span_mask(valid, None, weight.dtype)
+
+    def span_function(self, start: int, end: int, keep_kv: bool = True) -> SpanFunction:
+        """Layers ``start..end-1`` on plain tensors, what a compiled forward traces as one graph:
+        ``(hidden (B, S, D), cos, sin, mask) -> (hidden, ((key, value) per layer))``; the
+        prefix's last layer computes its K/V only (as the eager loop without ``need_hidden``).
+        ``keep_kv`` is accepted for the common signature: the prefix always keeps them."""
+        layers = list(self.layers[start:end])
+        last = len(self.layers) - 1
+
+        def run(hidden: Tensor, cos: Tensor, sin: Tensor, mask: Tensor) -> tuple[Tensor, tuple[tuple[Tensor, Tensor], ...]]:
+            kvs: list[tuple[Tensor, Tensor]] = []
+            for i, layer in zip(range(start, end), layers):
+                h, _ = layer.input_layernorm(hidden)
+                k, v = layer.self_attn.kv(h, cos, sin)
+                kvs.append((k, v))
+                if i == last:
+                    break
+                out, _ = attend(layer.self_attn.queries(h, cos, sin), k, v, mask)
+                hidden = _residual(hidden, layer.self_attn.output(out), None)
+                h, _ = layer.post_attention_layernorm(hidden)
+                hidden = _residual(hidden, layer.mlp(h), None)
+            return hidden, tuple(kvs)
+
+        return run
 
 
 def _checked_kv(compressor: Compressor, out: tuple[Tensor, ...], k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
@@ -295,18 +369,19 @@ class ExpertGemma(nn.Module):
         x = x.to(dtype)
         cos, sin = rope_cos_sin(position_ids, cfg.head_dim, cfg.rope_theta, dtype)
         b, ls = x.shape[:2]
-        masks: dict[int, Tensor] = {}
+        mask, seen = None, None
         for layer, pkv in zip(self.layers, prefix):
             sp = pkv.key.shape[2]
-            mask = masks.get((id(pkv.valid), id(pkv.bias)))
-            if mask is None:
+            # consecutive layers with the same key set share a mask; compared by identity, not
+            # id() (a compiled denoising step would guard on the ids and recompile every call)
+            if seen is None or pkv.valid is not seen[0] or pkv.bias is not seen[1]:
                 mask = torch.cat([pkv.valid[:, None, :].expand(b, ls, sp), suffix_mask], dim=2)[:, None]
                 if pkv.bias is not None:
                     bias = torch.cat([pkv.bias, torch.zeros(b, ls, dtype=pkv.bias.dtype, device=x.device)], dim=1)
                     mask = torch.zeros(mask.shape, dtype=dtype, device=x.device).masked_fill_(
                         ~mask, torch.finfo(dtype).min
                     ) + bias.to(dtype)[:, None, None, :]
-                masks[(id(pkv.valid), id(pkv.bias))] = mask
+                seen = (pkv.valid, pkv.bias)
             h, gate = layer.input_layernorm(x, cond)
             q = layer.self_attn.queries(h, cos, sin)
             k, v = layer.self_attn.kv(h, cos, sin)

@@ -22,7 +22,7 @@ prefix's valid count.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -156,6 +156,11 @@ class Pi0(CompressorHost, nn.Module):
     @property
     def expert(self) -> ExpertGemma:
         return self.paligemma_with_expert.gemma_expert.model
+
+    @property
+    def graph_backbone(self) -> PrefixGemma:
+        """The layer stack ``team_vla.compile`` compiles runs of (``span_function``)."""
+        return self.prefix_lm
 
     @property
     def num_backbone_layers(self) -> int:
@@ -312,12 +317,16 @@ class Pi0(CompressorHost, nn.Module):
         width = self.config.vlm.width
         p = self.config.vision.num_patches
         if image_masks is None:
-            return self.projector(self.vision(flat)).reshape(b, v, p, width)
+            return self.run_graph("vision", self.image_tokens, flat).reshape(b, v, p, width)
         keep = image_masks.reshape(-1)
         out = torch.zeros(b * v, p, width, dtype=self.projector.linear.weight.dtype, device=images.device)
         if bool(keep.any()):
-            out[keep] = self.projector(self.vision(flat[keep]))
+            out[keep] = self.run_graph("vision", self.image_tokens, flat[keep])
         return out.reshape(b, v, p, width)
+
+    def image_tokens(self, images: Tensor) -> Tensor:
+        """(N, 3, S, S) -> (N, P, width): SigLIP and the projector (one compiled graph)."""
+        return self.projector(self.vision(images))
 
     def _check_inputs(
         self, images: Tensor, image_masks: Tensor, tokens: Tensor, token_masks: Tensor, state: Tensor
@@ -373,10 +382,14 @@ class Pi0(CompressorHost, nn.Module):
         hidden = torch.cat([img.reshape(b, v * p, width).to(text.dtype), text], dim=1)
         layout = prefix_layout(image_masks, tokens, token_masks, cfg.vision.grid, instruction_mask)
         positions = prefix_position_ids(image_masks, token_masks, p)
-        state = SequenceState(hidden, positions, layout, extras={"images": images, "image_masks": image_masks})
+        buckets = self.buckets if self._compressor.pads_to_buckets else None
+        padded = replace(layout, buckets=buckets)  # the prefix and every shortened one padded to a bucket
+        state = SequenceState(hidden, positions, padded, extras={"images": images, "image_masks": image_masks})
         if drop:
             # Exact: these slots are keys nobody may attend to, and positions are kept.
             state = state.select(layout.valid)
+        else:
+            state = state.padded_to(padded.bucket_width(padded.seq_len))
         return state, layout, img
 
     def run_prefix(
@@ -501,11 +514,41 @@ class Pi0(CompressorHost, nn.Module):
             noise = torch.randn(shape, generator=generator, dtype=torch.float32).to(self.device)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise must have shape {shape}, got {tuple(noise.shape)}")
+        self.begin_graphs()
         cache = self.run_prefix(images, image_masks, tokens, token_masks, instruction_mask)
-        state = state.to(self.device, torch.float32)
+        # copies made here are inference tensors like every later x_t: a compiled denoising step
+        # then meets one kind of tensor (a caller's ordinary tensor would recompile it)
+        state = state.to(self.device, torch.float32, copy=True)
+        noise = noise.to(self.device, torch.float32, copy=True)
         with Timer(self.last_stats, "expert", self.device):
-            return euler_sample(lambda x, t: self.denoise_step(cache, state, x, t), noise.to(self.device, torch.float32), steps,
-                                float64_grid=self.conventions.pipeline == "lerobot")
+            return euler_sample(lambda x, t: self.run_graph("denoise", self.denoise_step, cache, state, x, t),
+                                noise, steps, float64_grid=self.conventions.pipeline == "lerobot")
+
+    def forward_tokens(self, **inputs: Any) -> Tensor:
+        """:meth:`sample_actions` under the name the Prismatic models' low-level entry has
+        (``model.warmup`` runs it on :meth:`warmup_example`)."""
+        return self.sample_actions(**inputs)
+
+    def warmup_example(self, batch: int = 1) -> dict[str, Tensor]:
+        """``sample_actions`` inputs of a synthetic LIBERO query: gray views in the two first
+        camera slots (the others masked), a short task text, zero state and noise."""
+        cfg = self.config
+        s = cfg.vision.image_size
+        masks = torch.zeros(batch, cfg.num_views, dtype=torch.bool)
+        masks[:, : min(2, cfg.num_views)] = True
+        texts = ["put the bowl on the plate"] * batch
+        if self.tokenizer is not None:
+            tokens, token_masks, instr = self.tokenizer.encode(texts)
+        else:  # BOS, three task ids, the closing newline
+            tokens = torch.zeros(batch, cfg.max_token_len, dtype=torch.long)
+            ids = torch.tensor([2, 109, 110, 111, 108][: cfg.max_token_len])
+            tokens[:, : len(ids)] = ids
+            token_masks, instr = tokens != 0, (tokens > 108)
+        return {
+            "images": torch.zeros(batch, cfg.num_views, 3, s, s), "image_masks": masks, "tokens": tokens,
+            "token_masks": token_masks, "state": torch.zeros(batch, cfg.action_dim), "instruction_mask": instr,
+            "noise": torch.zeros(batch, cfg.action_horizon, cfg.action_dim),
+        }
 
 
 def _predict_action_impl(
