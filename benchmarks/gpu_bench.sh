@@ -8,11 +8,22 @@
 #
 #   bash benchmarks/gpu_bench.sh [OUT]
 #
+# Then the compiled forward (benchmarks/compiled_check.py): for each COMPILE_MODES entry
+# (default, max-autotune, reduce-overhead = CUDA graphs) full and TEAM compiled vs the same
+# model eager, interleaved, the first (compiling) query apart, steady-state recompiles counted,
+# and one compiled TEAM forward with every graph call under
+# torch.cuda.set_sync_debug_mode("error") (no sync inside a graph; the ones outside counted).
+# Writes compiled.json / compiled.txt.
+#
 # Knobs (environment): PYTHON (default .venv/bin/python, else python3), REPEATS (20),
 # WARMUP (3), METHODS (all), DEVICE (cuda), CONFIG (full), BUDGET_S (420: the bench's own
-# time limit), FLOPS_REPORT (1; 0 skips the 12 s FLOPs report). DEVICE=cpu CONFIG=tiny
-# runs the same code path on a CPU (tests/test_bench.py does): only the CUDA-event timer
-# itself needs a GPU (its code is tested with a stand-in event class).
+# time limit), FLOPS_REPORT (1; 0 skips the 12 s FLOPs report), SKIP_BENCH (0; 1 runs the
+# compiled part only), COMPILE_MODES (default,max-autotune,reduce-overhead; empty skips it),
+# COMPILE_BACKEND (inductor; "eager" traces only: the CPU smoke), COMPILE_REPEATS (10),
+# COMPILE_BUDGET_S (480). DEVICE=cpu CONFIG=tiny runs the same code path on a CPU
+# (tests/test_bench.py does): only the CUDA-event timer and the sync debug mode need a GPU
+# (the timer's code is tested with a stand-in event class; on a CPU the check counts the
+# device reads inside and outside the graph calls instead).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -44,11 +55,23 @@ fi
 args=(bench --config "$CONFIG" --device "$DEVICE" --repeats "$REPEATS" --warmup "$WARMUP" --out "$OUT_DIR")
 if [[ -n "${METHODS:-}" ]]; then args+=(--methods "$METHODS"); fi
 if [[ "$CONFIG" == full ]]; then args+=(--dtype bfloat16); fi
-start=$(date +%s)
-timeout "$BUDGET_S" "$PYTHON" -m team_vla.cli "${args[@]}"
-echo "gpu_bench.sh: bench took $(( $(date +%s) - start )) s" | tee -a "$OUT_DIR/gpu.txt"
+if [[ "${SKIP_BENCH:-0}" != 1 ]]; then
+    start=$(date +%s)
+    timeout "$BUDGET_S" "$PYTHON" -m team_vla.cli "${args[@]}"
+    echo "gpu_bench.sh: bench took $(( $(date +%s) - start )) s" | tee -a "$OUT_DIR/gpu.txt"
+fi
+
+COMPILE_MODES=${COMPILE_MODES-default,max-autotune,reduce-overhead}
+if [[ -n "$COMPILE_MODES" ]]; then
+    cargs=(--config "$CONFIG" --device "$DEVICE" --modes "$COMPILE_MODES" --backend "${COMPILE_BACKEND:-inductor}"
+           --repeats "${COMPILE_REPEATS:-10}" --json "$OUT_DIR/compiled.json")
+    if [[ "$CONFIG" == full ]]; then cargs+=(--dtype bfloat16); fi
+    start=$(date +%s)
+    timeout "${COMPILE_BUDGET_S:-480}" "$PYTHON" benchmarks/compiled_check.py "${cargs[@]}" | tee "$OUT_DIR/compiled.txt"
+    echo "gpu_bench.sh: compiled check took $(( $(date +%s) - start )) s" | tee -a "$OUT_DIR/gpu.txt"
+fi
 
 if [[ "${FLOPS_REPORT:-1}" == 1 ]]; then
     "$PYTHON" benchmarks/flops_report.py --json "$OUT_DIR/flops.json" > "$OUT_DIR/flops.txt"
 fi
-echo "gpu_bench.sh: wrote $OUT_DIR/bench.md, bench.json, figure5_final_tokens.png, gpu.txt (+ flops.json)"
+echo "gpu_bench.sh: wrote $OUT_DIR/bench.md, bench.json, figure5_final_tokens.png, gpu.txt (+ flops.json, compiled.json)"

@@ -118,11 +118,16 @@ def test_interleaved_rounds_time_every_config_with_the_given_timer() -> None:
 def test_gpu_bench_script_runs_its_code_path_on_cpu(tmp_path: Path) -> None:
     out = tmp_path / "gpu"
     env = {**os.environ, "DEVICE": "cpu", "CONFIG": "tiny", "REPEATS": "1", "WARMUP": "0", "METHODS": "fastv",
-           "FLOPS_REPORT": "0", "PYTHON": sys.executable}
+           "FLOPS_REPORT": "0", "PYTHON": sys.executable, "COMPILE_MODES": "default", "COMPILE_BACKEND": "eager",
+           "COMPILE_REPEATS": "1"}
     proc = subprocess.run(["bash", str(REPO / "benchmarks" / "gpu_bench.sh"), str(out)], env=env, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert {"bench.md", "bench.json", "figure5_final_tokens.png", "gpu.txt"} <= {p.name for p in out.iterdir()}
+    assert {"bench.md", "bench.json", "figure5_final_tokens.png", "gpu.txt", "compiled.json"} <= {p.name for p in out.iterdir()}
+    compiled = json.loads((out / "compiled.json").read_text())["modes"]["default"]
+    check = compiled["sync_check_team"]  # the CPU stand-in of set_sync_debug_mode("error")
+    assert check["graph_calls"] >= 4 and check["reads_inside_graphs"] == 0 and check["reads_outside_graphs"] <= 2
+    assert compiled["team"]["steady_recompiles"] == 0 and compiled["full"]["compiled_ms"] > 0
     result = json.loads((out / "bench.json").read_text())
     rows = result["rows"]
     assert [r["config"] for r in rows] == ["full", "fastv_default"]
