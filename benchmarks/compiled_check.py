@@ -36,11 +36,11 @@ import torch
 import team_vla
 from team_vla.bench import harness
 from team_vla.bench.hardware import plan_model
+from team_vla.bench.host_reads import counting_reads
 from team_vla.graphs import compile_counters, eager_forward
 
 MODES = ("default", "max-autotune", "reduce-overhead")
 UNNORM = "libero_spatial_no_noops"
-_READERS = ("item", "tolist", "__bool__", "nonzero", "cpu")
 
 
 def timed(model: Any, frames: Any, proprio: Any) -> float:
@@ -53,28 +53,6 @@ def timed(model: Any, frames: Any, proprio: Any) -> float:
     if cuda:
         torch.cuda.synchronize(model.device)
     return (time.perf_counter() - t) * 1e3
-
-
-@contextlib.contextmanager
-def counting_reads() -> Iterator[collections.Counter]:
-    """Count the calls of each device-reading Tensor method inside the block."""
-    counts: collections.Counter = collections.Counter()
-    originals = {name: getattr(torch.Tensor, name) for name in _READERS}
-
-    def counted(name: str, original: Any) -> Any:
-        def call(self: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
-            counts[name] += 1
-            return original(self, *args, **kwargs)
-
-        return call
-
-    for name, original in originals.items():
-        setattr(torch.Tensor, name, counted(name, original))
-    try:
-        yield counts
-    finally:
-        for name, original in originals.items():
-            setattr(torch.Tensor, name, original)
 
 
 def guard_graphs(model: Any, enter: Callable[[], Any]) -> list[int]:

@@ -10,15 +10,14 @@ at every layer did, and every host count a layout carries equals the device's.
 
 from __future__ import annotations
 
-import collections
-import contextlib
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
 import torch
 
 import team_vla
+from team_vla.bench.host_reads import counting_reads
 from team_vla.compress import loop
 from team_vla.compress.api import registry
 from team_vla.compress.layout import HostCounts, TokenLayout
@@ -46,31 +45,6 @@ TEMPORAL = ("vla_cache", "specprune")
 def _params(default: tuple[str, ...]) -> list:
     """Every method; those outside ``default`` marked slow (the default run's time budget)."""
     return [pytest.param(n, marks=() if n in default else pytest.mark.slow) for n in sorted(READS)]
-
-
-_READERS = ("item", "tolist", "__bool__", "nonzero", "cpu")
-
-
-@contextlib.contextmanager
-def counting_reads() -> Iterator[collections.Counter]:
-    """Count the calls of each device-reading Tensor method inside the block."""
-    counts: collections.Counter = collections.Counter()
-    originals = {name: getattr(torch.Tensor, name) for name in _READERS}
-
-    def counted(name: str, original: Any) -> Any:
-        def call(self: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
-            counts[name] += 1
-            return original(self, *args, **kwargs)
-
-        return call
-
-    for name, original in originals.items():
-        setattr(torch.Tensor, name, counted(name, original))
-    try:
-        yield counts
-    finally:
-        for name, original in originals.items():
-            setattr(torch.Tensor, name, original)
 
 
 def _attach(model: Any, name: str) -> None:
