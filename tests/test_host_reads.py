@@ -175,3 +175,27 @@ def test_buckets_are_checked() -> None:
             model.buckets = bad
     model.buckets = [16, 32]
     assert model.buckets == (16, 32)
+
+
+def test_openvla_team_with_read_out_guides_reads_twice_more_than_no_method() -> None:
+    """OpenVLA's TEAM ranks by the text and the read-out (merge_guides="readout"): stage 2 now
+    takes the guides' width from the host counts. Measured on this model: 32 reads with no
+    method (most of them the greedy decode's), 34 with TEAM (stage 1's kept counts and one
+    ``__bool__`` more); 35 before, when stage 2 read the guide count from the device."""
+    import dataclasses
+
+    from team_vla.models.openvla import OpenVLA, OpenVLAConfig
+
+    cfg = OpenVLAConfig.tiny()
+    model = OpenVLA.random(cfg.with_(text=dataclasses.replace(cfg.text, num_hidden_layers=4)), seed=0)
+    image = frames(0)[0]
+
+    def reads(method: str | None) -> int:
+        team_vla.compress(model, method)
+        model.predict_action(image, INSTRUCTIONS[0], "libero_goal_no_noops")
+        with counting_reads() as counts:
+            model.predict_action(image, INSTRUCTIONS[0], "libero_goal_no_noops")
+        return sum(counts.values())
+
+    assert model.team_preset("libero_goal").merge_guides == "readout"
+    assert reads("libero_goal") <= reads(None) + 2

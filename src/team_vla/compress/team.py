@@ -198,10 +198,14 @@ class TeamCompressor(Compressor):
             guide_roles = (*self._text_roles(), Role.ACTION)
             guide_counts = host.count(*guide_roles)
             guide_pos, guide_valid = layout.pack_roles(*guide_roles)
-        else:  # the read-out positions overlap the text roles: one device read for the width
+        else:  # the read-out positions may overlap the text roles: the exact count is unknown on the host
             guides = layout.mask(*self._text_roles()) | layout.readout
-            guide_counts = tuple(guides.sum(dim=1).tolist())
-            guide_pos, guide_valid = pack_positions(guides, guide_counts)
+            text, readout = host.count(*self._text_roles()), host.readout()
+            # packed to the no-overlap width (text + read-out): the extra slots are invalid
+            # guides, which rank_by_guidance masks out of its maximum; a row has a guide iff
+            # it has a text or a read-out position (no device read either way)
+            guide_counts = tuple(max(t, r) for t, r in zip(text, readout))
+            guide_pos, guide_valid = pack_positions(guides, None, max(t + r for t, r in zip(text, readout)))
         if min(guide_counts) == 0:
             raise ValueError(
                 f"TEAM stage 2 ranks visual tokens by their guides (merge_guides={self.config.merge_guides!r}); "
