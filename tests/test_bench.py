@@ -26,7 +26,7 @@ ARM_BF16 = "processor\t: 0\nFeatures\t: fp asimd sve bf16 i8mm\n"
 
 
 def test_bench_configs_are_the_full_model_the_team_presets_and_each_method() -> None:
-    from team_vla.bench.command import select_specs
+    from team_vla.bench.harness import select_specs
     from team_vla.config import TeamConfig
 
     every = select_specs(None)

@@ -15,8 +15,6 @@ labelled fallback (:mod:`team_vla.bench.hardware`) instead of hours.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
 import time
@@ -26,27 +24,6 @@ from typing import Any, Callable, Sequence
 from team_vla.bench.hardware import ModelPlan, has_native_bf16, plan_model
 
 FIGURE5 = "figure5_final_tokens.png"
-
-
-def select_specs(methods: Sequence[str] | None) -> dict[str, Any]:
-    """``{"full": None, name: options}`` for ``methods`` ('team' = the paper budget and the
-    four presets; a peer = its published default); None or empty = everything."""
-    from team_vla.bench import harness
-    from team_vla.compress.api import make_options, registry
-
-    known = ("team", *harness.PEERS)
-    wanted = list(methods or known)
-    bad = [m for m in wanted if m not in known]
-    if bad:
-        raise ValueError(f"--methods: unknown method {bad[0]!r}; expected names from {', '.join(known)}")
-    assert set(harness.PEERS) <= set(registry())
-    specs: dict[str, Any] = {"full": None}
-    if "team" in wanted:
-        specs.update({k: v for k, v in harness.team_configs().items() if v is not None})
-    for m in harness.PEERS:
-        if m in wanted:
-            specs[f"{m}_default"] = make_options(m)
-    return specs
 
 
 def final_visual(stats: Any) -> int:
@@ -93,22 +70,6 @@ def seven_b_flops(specs: dict[str, Any], model: Any, plan: ModelPlan,
                                "the 7B); the token columns and Figure 5 come from the same traces")
 
 
-def environment(plan: ModelPlan, timer: Any, native: bool) -> dict[str, Any]:
-    """What the numbers were measured on (timing.environment plus versions and the model plan)."""
-    import numpy
-
-    import team_vla
-    from team_vla.bench.timing import environment as timing_environment
-
-    env = timing_environment()
-    env.update({
-        "team_vla": team_vla.__version__, "numpy": numpy.__version__, "platform": platform.platform(),
-        "native_bf16_cpu": native, "model": plan.label, "model_reason": plan.reason, "fallback": plan.fallback,
-        "timer": timer.kind, "cpu_count": os.cpu_count(),
-    })
-    return env
-
-
 def run_bench(
     *,
     config: str = "full",
@@ -133,7 +94,7 @@ def run_bench(
     plan = plan_model(config, device, dtype, native_bf16=native, truncate_layers=truncate_layers, **kwargs)
     if log:
         log(f"model: {plan.label} ({plan.reason})")
-    specs = select_specs(methods)
+    specs = harness.select_specs(methods)
     t0 = time.perf_counter()
     model = harness.build_model(plan)
     depth = model.config.text.num_hidden_layers
@@ -172,7 +133,7 @@ def run_bench(
     return {
         "benchmark": "team-vla bench", "config": config, "layers": depth, "dtype": plan.dtype, "device": device,
         "repeats": repeats, "warmup": warmup, "instruction": harness.INSTRUCTION, "build_s": build_s,
-        "flops_source": flops_source, "rows": rows, "env": environment(plan, timer, native),
+        "flops_source": flops_source, "rows": rows, "env": harness.run_environment(plan, timer, native),
     }
 
 
@@ -366,6 +327,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return bench_openvla(args, methods)
     if compile_mode is not None:
         return bench_compiled(args, methods)
+    from team_vla.bench.harness import select_specs
+
     select_specs(methods)  # bad names fail before the model is built
     out = out_dir(args.out)
     result = run_bench(config=args.config, device=args.device, dtype=args.dtype, methods=methods, repeats=args.repeats,

@@ -41,10 +41,8 @@ def twin(model: Any) -> Any:
 def compile_specs(methods: Sequence[str] | None, depth: int) -> dict[str, Any]:
     """``{"full": None, "team_paper_budget_196_M80": ..., "<peer>_default": ...}`` for
     ``methods`` (default: TEAM only; 'team' = the paper budget), fitted to ``depth`` layers."""
-    from team_vla.bench.command import select_specs
-
     wanted = list(methods or ["team"])
-    specs = select_specs(wanted)  # a ValueError naming the known methods
+    specs = harness.select_specs(wanted)  # a ValueError naming the known methods
     keep = {k: v for k, v in specs.items() if not k.startswith("preset_")}
     return harness.fit_specs(keep, depth)
 
@@ -194,9 +192,7 @@ def run_compile_bench(
 
 
 def _environment(plan: ModelPlan, timer: Any, native: bool) -> dict[str, Any]:
-    from team_vla.bench.command import environment
-
-    return environment(plan, timer, native)
+    return harness.run_environment(plan, timer, native)
 
 
 def _ms(r: dict[str, Any]) -> str:

@@ -218,3 +218,42 @@ def run_lengths(values: Sequence[int]) -> str:
         else:
             out.append([v, 1])
     return " ".join(f"{v}x{n}" for v, n in out)
+
+
+def select_specs(methods: Sequence[str] | None) -> dict[str, Any]:
+    """``{"full": None, name: options}`` for ``methods`` ('team' = the paper budget and the
+    four presets; a peer = its published default); None or empty = everything."""
+    from team_vla.compress.api import make_options, registry
+
+    known = ("team", *PEERS)
+    wanted = list(methods or known)
+    bad = [m for m in wanted if m not in known]
+    if bad:
+        raise ValueError(f"--methods: unknown method {bad[0]!r}; expected names from {', '.join(known)}")
+    assert set(PEERS) <= set(registry())
+    specs: dict[str, Any] = {"full": None}
+    if "team" in wanted:
+        specs.update({k: v for k, v in team_configs().items() if v is not None})
+    for m in PEERS:
+        if m in wanted:
+            specs[f"{m}_default"] = make_options(m)
+    return specs
+
+
+def run_environment(plan: ModelPlan, timer: Any, native: bool) -> dict[str, Any]:
+    """What the numbers were measured on (timing.environment plus versions and the model plan)."""
+    import os
+    import platform
+
+    import numpy
+
+    import team_vla
+    from team_vla.bench.timing import environment as timing_environment
+
+    env = timing_environment()
+    env.update({
+        "team_vla": team_vla.__version__, "numpy": numpy.__version__, "platform": platform.platform(),
+        "native_bf16_cpu": native, "model": plan.label, "model_reason": plan.reason, "fallback": plan.fallback,
+        "timer": timer.kind, "cpu_count": os.cpu_count(),
+    })
+    return env
