@@ -2,11 +2,11 @@
 ``fullgraph=True`` (a graph break raises), compiled == eager (float32 rel. L2 <= 1e-5) with
 the same kept tokens, per model family.
 
-Split for the default run's time budget (inductor compiles each graph's C++ code, tens of
-seconds on this 2-core CPU): TEAM on OpenVLA-OFT in the default run (the vision towers,
-projector, head and TEAM's two layer runs); no method on OFT, both on OpenVLA and every
-other method marked slow. tests/test_compile.py traces every method with dynamo's "eager"
-backend in the default run.
+All marked slow (CI's last pass runs them): inductor compiles each graph's C++ code, and
+with a cold cache (a fresh CI machine) even the smallest case, TEAM on OpenVLA-OFT (towers,
+projector, head, TEAM's two layer runs), took 87-132 s on the 2-core CPU, more than the
+default run's budget leaves. tests/test_compile.py traces every method with dynamo's "eager"
+backend (same graphs, same fullgraph check, no C++) in the default run.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def compiled(family: str):
 
 def _cases() -> list:
     return [
-        pytest.param(f, n, id=f"{f}-{n}", marks=() if (f, n) == ("oft", "team") else pytest.mark.slow)
+        pytest.param(f, n, id=f"{f}-{n}", marks=pytest.mark.slow)
         for f in ("oft", "openvla")
         for n in METHODS
     ]
