@@ -137,6 +137,7 @@ def test_cli_runs_a_real_pi0_episode_with_team(tmp_path: Path) -> None:
 def test_cli_rejects_bad_pi0_arguments(tmp_path: Path) -> None:
     from team_vla import cli
 
+    procs: list[tuple[list[str], str, subprocess.Popen]] = []
     for args, match in (
         (["--random-model", "pi0-tiny", "--model", "pi1"], "--model 'pi1'"),
         (["--random-model", "pi0-large"], "--random-model 'pi0-large'"),
@@ -144,7 +145,12 @@ def test_cli_rejects_bad_pi0_arguments(tmp_path: Path) -> None:
         (["--random-model", "pi05-tiny", "--unnorm-key", "libero_goal_no_noops"], "--unnorm-key applies to OpenVLA-OFT"),
         (["--random-model", "pi0-tiny", "--pi0-option", "delta_actions=maybe"], "must be true or false"),
     ):
-        proc = subprocess.run([sys.executable, "-m", "team_vla.cli", "eval", "--suite", "libero_goal", *args],
-                              cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=120)
-        assert proc.returncode != 0 and match in proc.stderr, (args, proc.stderr[-500:])
+        # the real entry point, all five started at once (each is an import, then an error)
+        procs.append((args, match, subprocess.Popen(
+            [sys.executable, "-m", "team_vla.cli", "eval", "--suite", "libero_goal", *args],
+            cwd=tmp_path, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )))
+    for args, match, proc in procs:
+        _, stderr = proc.communicate(timeout=120)
+        assert proc.returncode != 0 and match in stderr, (args, stderr[-500:])
     assert cli.build_parser().parse_args(["eval", "--suite", "libero_goal", "--random-model", "pi0-tiny"]).model == "oft"

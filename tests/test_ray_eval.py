@@ -245,6 +245,7 @@ def test_ray_run_equals_a_local_run_and_a_killed_worker_loses_nothing(
     assert not _gone({r["pid"] for r in rows}, timeout=30)
 
 
+@pytest.mark.slow  # ~50 s (a served model, a cluster, a killed driver); the killed-worker resume above stays in the default run
 def test_a_killed_driver_resumes_with_workers_querying_a_served_model(
     reference: tuple[list[dict[str, Any]], list[list[np.ndarray]]], cluster: str, tmp_path: Path
 ) -> None:

@@ -130,6 +130,7 @@ def test_compiled_and_eager_server_processes_answer_alike() -> None:
         np.testing.assert_allclose(c, e, **TOL)
 
 
+@pytest.mark.slow  # a regression test of dynamo's recompile limit (6-14 s); the warm-up itself is checked above
 def test_a_warm_up_over_a_ladder_of_more_than_eight_widths_compiles_every_width() -> None:
     """dynamo keeps at most ``recompile_limit`` (8 by default) entries per code object; the
     ladder's widths are more (~29 by default), and under ``fullgraph=True`` the 9th failed."""
