@@ -14,7 +14,7 @@ from team_vla.config import TeamConfig
 
 __version__ = "0.1.0"
 
-__all__ = ["TeamConfig", "TeamCompressor", "compile", "compress", "compressed", "OpenVLA", "OpenVLAConfig", "OpenVLAOFT", "Pi0", "methods", "__version__"]
+__all__ = ["TeamConfig", "TeamCompressor", "compile", "compress", "compressed", "OpenVLA", "OpenVLAConfig", "OpenVLAOFT", "Pi0", "SmolVLA", "SmolVLAConfig", "methods", "__version__"]
 
 
 def __getattr__(name: str) -> Any:
@@ -39,4 +39,8 @@ def __getattr__(name: str) -> Any:
         from team_vla.models.pi0 import Pi0
 
         return Pi0
+    if name in ("SmolVLA", "SmolVLAConfig"):
+        from team_vla.models import smolvla
+
+        return getattr(smolvla, name)
     raise AttributeError(f"module 'team_vla' has no attribute {name!r}")
