@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     from team_vla.bench import ablate as ablate_cli
     from team_vla.bench import command as bench_cli
     from team_vla.cli import eval_command, report_command
-    from team_vla.serve import cli as serve_cli
+    from team_vla.cli import serve_command as serve_cli
     from team_vla.viz import command as viz_command
 
     eval_command.register(sub)
