@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     from team_vla.bench import command as bench_cli
     from team_vla.cli import eval_command, report_command
     from team_vla.cli import serve_command as serve_cli
-    from team_vla.viz import command as viz_command
+    from team_vla.cli import viz_command
 
     eval_command.register(sub)
     report_command.register(sub)
