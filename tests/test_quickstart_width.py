@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from team_vla import cli, quickstart
+from team_vla import cli
+from team_vla.cli import quickstart_command as quickstart
 from team_vla.bench import width
 from team_vla.eval.store import ResultStore, RunSpec
 

@@ -51,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     # where ``cmd_name(args) -> int`` raises CliError for bad input. Imported here, not at the
     # top: importing team_vla.cli.common (which runs this package's __init__ first) must not
     # pull in the subcommands that import it.
-    from team_vla import quickstart
+    from team_vla.cli import quickstart_command as quickstart
     from team_vla.bench import ablate as ablate_cli
     from team_vla.bench import command as bench_cli
     from team_vla.cli import eval_command, report_command
