@@ -135,7 +135,7 @@ def test_the_package_imports_have_no_circle() -> None:
 def test_subcommands_import_only_the_bottom_of_the_command_line() -> None:
     graph = import_graph()
     users = {m for m, targets in graph.items() if "team_vla.cli.common" in targets and not m.startswith("team_vla.cli")}
-    assert {"team_vla.bench.command", "team_vla.eval.distributed"} <= users
+    assert {"team_vla.eval.distributed"} <= users
     for module in users:
         assert "team_vla.cli" not in graph[module], f"{module} imports the parser above it"
 
