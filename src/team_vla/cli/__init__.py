@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     # top: importing team_vla.cli.common (which runs this package's __init__ first) must not
     # pull in the subcommands that import it.
     from team_vla.cli import quickstart_command as quickstart
-    from team_vla.bench import ablate as ablate_cli
+    from team_vla.cli import ablate_command as ablate_cli
     from team_vla.cli import bench_command as bench_cli
     from team_vla.cli import eval_command, report_command
     from team_vla.cli import serve_command as serve_cli
