@@ -114,7 +114,7 @@ def test_the_mode_joins_the_model_id_so_compiled_and_eager_episodes_never_share_
 
 
 def test_serve_and_eval_pass_the_mode_on(monkeypatch: pytest.MonkeyPatch) -> None:
-    from team_vla.eval.distributed import policy_factory
+    from team_vla.cli.eval_ray import policy_factory
     from team_vla.cli.serve_command import validate_serve_args
 
     parser = cli.build_parser()

@@ -132,12 +132,12 @@ def test_the_package_imports_have_no_circle() -> None:
     assert not found, "import circles (a -> b: a imports b):\n" + "\n".join(" -> ".join(c) for c in found)
 
 
-def test_subcommands_import_only_the_bottom_of_the_command_line() -> None:
+def test_nothing_below_the_command_line_imports_it() -> None:
     graph = import_graph()
-    users = {m for m, targets in graph.items() if "team_vla.cli.common" in targets and not m.startswith("team_vla.cli")}
-    assert {"team_vla.eval.distributed"} <= users
-    for module in users:
-        assert "team_vla.cli" not in graph[module], f"{module} imports the parser above it"
+    assert {"team_vla.cli.serve_command", "team_vla.cli.eval_ray"} <= set(graph)  # the subcommands live in cli/
+    upward = {m: sorted(t for t in targets if t == "team_vla.cli" or t.startswith("team_vla.cli."))
+              for m, targets in graph.items() if not (m == "team_vla.cli" or m.startswith("team_vla.cli."))}
+    assert not {m: t for m, t in upward.items() if t}, "modules below cli/ that import it"
 
 
 def _write(root: Path, files: dict[str, str]) -> None:

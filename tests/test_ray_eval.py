@@ -463,7 +463,7 @@ def test_eval_ray_runs_the_original_openvla_as_a_local_run(cluster: str, tmp_pat
     """``eval --model openvla --ray``: the actors build the original OpenVLA (they used to build
     an OFT policy, for which 'openvla-tiny' is no model); the stored episode equals a local one."""
     from team_vla import cli
-    from team_vla.eval.distributed import policy_factory
+    from team_vla.cli.eval_ray import policy_factory
 
     args = cli.build_parser().parse_args(["eval", "--suite", "libero_spatial", "--model", "openvla", "--random-model",
                                           "openvla-tiny", "--method", "fastv", "--ray", "--db", str(tmp_path / "r.db")])

@@ -199,7 +199,7 @@ def test_a_started_row_rerun_elsewhere_counts_once(tmp_path: Path) -> None:
 def test_servers_of_different_policies_are_refused_before_any_actor_starts(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from team_vla.eval.distributed import policy_factory
+    from team_vla.cli.eval_ray import policy_factory
     from team_vla.eval.policy import PolicyInfo
     from team_vla.serve import client
 

@@ -197,7 +197,7 @@ def test_eval_ray_workers_build_the_named_familys_policy(tmp_path: Any, model: s
                                                          family: str) -> None:
     """``eval --ray`` builds each actor's policy with :func:`policy_factory`: it used to build an
     OpenVLA-OFT policy for ``--model openvla`` (``openvla-tiny`` was then an unknown name)."""
-    from team_vla.eval.distributed import policy_factory
+    from team_vla.cli.eval_ray import policy_factory
 
     args = cli.build_parser().parse_args(["eval", "--suite", "libero_spatial", "--ray", "--model", model,
                                           "--random-model", random_model, "--method", "none",

@@ -67,7 +67,7 @@ def register(sub: Any) -> None:
     ev.add_argument("--unnorm-key", default=None, help="action statistics key (default: <suite>_no_noops)")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_compile_argument(ev, "and warm it up before the first episode; the mode is part of the run key")
-    from team_vla.eval.distributed import add_ray_arguments
+    from team_vla.cli.eval_ray import add_ray_arguments
 
     add_ray_arguments(ev)  # --ray, --workers, --cpus-per-worker, --gpus-per-worker (docs/ray.md)
     ev.set_defaults(func=cmd_eval)
@@ -151,12 +151,12 @@ def validate_eval_args(args: argparse.Namespace) -> Any:
         raise CliError("--video-all needs --video-dir")
     if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
         raise CliError(f"--dtype {args.dtype!r}: expected bfloat16, float32 or float16")
-    from team_vla.eval.distributed import check_ray_args
+    from team_vla.cli.eval_ray import check_ray_args
 
     check_ray_args(args)
     check_device(args.device, here=getattr(args, "ray", None) is None)
     if getattr(args, "server", None) is not None:
-        from team_vla.serve.client import check_eval_server_args
+        from team_vla.cli.eval_server import check_eval_server_args
 
         check_eval_server_args(args)
     elif getattr(args, "token_file", None) is not None:
@@ -175,7 +175,7 @@ def validate_eval_args(args: argparse.Namespace) -> Any:
 def cmd_eval(args: argparse.Namespace) -> int:
     plan = validate_eval_args(args)
     if getattr(args, "ray", None) is not None:  # the same run on Ray actors (docs/ray.md)
-        from team_vla.eval.distributed import eval_on_ray
+        from team_vla.cli.eval_ray import eval_on_ray
 
         outcome = eval_on_ray(args, plan)
     else:
@@ -203,7 +203,7 @@ def eval_here(args: argparse.Namespace, plan: Any) -> Any:
     try:
         tasks = list_tasks(plan.suite)  # LIBERO problems surface before a model is loaded
         if args.server is not None:  # the model runs in a `team-vla serve` elsewhere
-            from team_vla.serve.client import remote_policy_from_args
+            from team_vla.cli.eval_server import remote_policy_from_args
 
             policy = remote_policy_from_args(args, plan.suite)
         elif args.model in ("pi0", "pi05") or (args.random_model or "").startswith("pi0"):
