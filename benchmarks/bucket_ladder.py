@@ -19,7 +19,7 @@ for several candidate ladders, over the widths the models really meet:
   stage 2 keeps its budget, so neither depends on the depth), not timings.
 
 Each query's per-layer widths are priced with the project's analytic FLOPs at the
-full-size shape (OpenVLA-OFT 7B, OpenVLA 7B, pi0 3.5B; bench.flops), once as run and once
+full-size shape (OpenVLA-OFT 7B, OpenVLA 7B, pi0 3.5B; flops.oft), once as run and once
 padded to the ladder (a padded slot costs a real token's projections, MLP and attention).
 Per candidate: the FLOPs overhead of the padding (mean over all queries, and the worst
 query), the widths met, and the graphs met (distinct (first layer, width) runs: the graphs
@@ -86,9 +86,9 @@ def at_full_depth(rows: list[list[int]], sample: int, fam: Family) -> list[int] 
 
 
 def build_families() -> list[Family]:
-    from team_vla.bench.flops import oft_analytic_flops, oft_meta_model
-    from team_vla.bench.openvla_flops import openvla_analytic_flops, openvla_meta_model
-    from team_vla.bench.pi0_flops import pi0_analytic_flops
+    from team_vla.flops.oft import oft_analytic_flops, oft_meta_model
+    from team_vla.flops.openvla import openvla_analytic_flops, openvla_meta_model
+    from team_vla.flops.pi0 import pi0_analytic_flops
     from team_vla.models.openvla.config import OpenVLAConfig
     from team_vla.models.openvla.model import OpenVLA
     from team_vla.models.openvla_oft import OpenVLAOFT

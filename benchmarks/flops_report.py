@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from team_vla.bench.flops import (
+from team_vla.flops.oft import (
     oft_analytic_flops,
     oft_counted_flops,
     oft_meta_model,

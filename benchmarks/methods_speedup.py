@@ -38,7 +38,7 @@ from typing import Any, Sequence
 import torch
 
 from team_vla import TeamConfig, compress
-from team_vla.bench.flops import trace_flops
+from team_vla.flops.oft import trace_flops
 from team_vla.bench.harness import INSTRUCTION, PEERS, make_inputs, method_flops, run_lengths, run_once, team_configs
 from team_vla.bench.timing import environment, write_json
 from team_vla.compress.api import make_options, registry

@@ -31,7 +31,7 @@ from typing import Any
 import torch
 
 from team_vla import TeamConfig, compress
-from team_vla.bench.pi0_flops import pi0_analytic_flops
+from team_vla.flops.pi0 import pi0_analytic_flops
 from team_vla.bench.timing import environment, write_json
 from team_vla.compress import Compressor
 from team_vla.models.pi0 import Pi0, Pi0Config
@@ -88,7 +88,7 @@ def configs(model: Pi0) -> dict[str, tuple[Any, bool]]:
 
 
 def analytic_flops(model: Pi0, seq: list[int], keys: list[int], mlp: list[int], views: int) -> dict[str, float]:
-    """The library's pi0 FLOPs model (:mod:`team_vla.bench.pi0_flops`: SigLIP on ``views``
+    """The library's pi0 FLOPs model (:mod:`team_vla.flops.pi0`: SigLIP on ``views``
     images, the prefix at the positions computed, its last layer K/V only, 10 expert steps over
     each layer's keys)."""
     f = pi0_analytic_flops(model.config, views, seq, keys, mlp)

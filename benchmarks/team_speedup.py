@@ -23,7 +23,7 @@ from typing import Any
 import torch
 
 from team_vla import TeamConfig, compress
-from team_vla.bench.flops import oft_analytic_flops, team_method_flops
+from team_vla.flops.oft import oft_analytic_flops, team_method_flops
 from team_vla.bench.harness import INSTRUCTION, make_inputs, team_configs
 from team_vla.bench.timing import environment, write_json
 from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from team_vla.bench import harness
-from team_vla.bench.flops import oft_analytic_flops, team_method_flops, token_counts
+from team_vla.flops.oft import oft_analytic_flops, team_method_flops, token_counts
 from team_vla.bench.hardware import has_native_bf16, plan_model
-from team_vla.bench.projection import (
+from team_vla.flops.projection import (
     flops_percent_7b, prompt_tokens, run_depth_of, seven_b_model, visual_schedule,
 )
 

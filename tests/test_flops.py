@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from team_vla.bench.flops import (
+from team_vla.flops.oft import (
     llama_layer_flops,
     oft_analytic_flops,
     oft_counted_flops,

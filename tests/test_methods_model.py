@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import team_vla
-from team_vla.bench.flops import oft_analytic_flops, token_counts, trace_flops
+from team_vla.flops.oft import oft_analytic_flops, token_counts, trace_flops
 from team_vla.compress.layout import Role
 
 from methods_helpers import batch_inputs, single, small_model

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from team_vla import OpenVLAConfig
-from team_vla.bench.openvla_flops import openvla_analytic_flops, openvla_counted_flops, openvla_meta_model
+from team_vla.flops.openvla import openvla_analytic_flops, openvla_counted_flops, openvla_meta_model
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def test_openvla_analytic_flops_equal_flop_counter_at_7b(seven_b) -> None:
 
 def test_openvla_report_pricing_of_stored_lengths() -> None:
     """A stored run's mean lengths (here a 2-layer run) priced at the 7B: the full model is 100 %."""
-    from team_vla.bench.openvla_flops import at_depth, openvla_flops_percent_7b
+    from team_vla.flops.openvla import at_depth, openvla_flops_percent_7b
 
     assert at_depth([291, 100], 32) == [291] * 16 + [100] * 16
     full = {"seq": [291.0, 291.0], "kv": [291.0, 291.0], "mlp": [291.0, 291.0], "visual_in": 256.0}

@@ -11,9 +11,9 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from team_vla.bench.flops import team_method_flops, trace_flops
-from team_vla.bench.pi0_flops import pi0_analytic_flops, pi0_counted_flops, pi0_meta_model, pi0_trace_flops
-from team_vla.bench.projection import pi0_flops_percent, pi0_full_model, run_depth_of
+from team_vla.flops.oft import team_method_flops, trace_flops
+from team_vla.flops.pi0 import pi0_analytic_flops, pi0_counted_flops, pi0_meta_model, pi0_trace_flops
+from team_vla.flops.projection import pi0_flops_percent, pi0_full_model, run_depth_of
 from team_vla.eval.pi0_policy import build_pi0_policy
 from team_vla.eval.protocol import PolicyInput
 from team_vla.eval.report import format_report, summarize

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from team_vla.bench.flops import oft_analytic_flops, token_counts
-from team_vla.bench.projection import flops_percent_7b, prompt_tokens, run_flops_percent, seven_b_model
+from team_vla.flops.oft import oft_analytic_flops, token_counts
+from team_vla.flops.projection import flops_percent_7b, prompt_tokens, run_flops_percent, seven_b_model
 from team_vla.eval.policy import build_policy
 from team_vla.eval.report import format_report, summarize
 from team_vla.eval.runner import EvalPlan, run_eval

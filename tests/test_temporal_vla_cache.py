@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import team_vla
-from team_vla.bench.flops import oft_analytic_flops, trace_flops
+from team_vla.flops.oft import oft_analytic_flops, trace_flops
 from team_vla.compress.base import Compressor, SequenceState
 from team_vla.methods.temporal import patch_cosine, static_patches
 from team_vla.methods.vla_cache import (

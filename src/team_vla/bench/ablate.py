@@ -9,7 +9,7 @@ key per row in the same SQLite file, so rerunning resumes and no row is computed
 
 Per row it reports the visual tokens kept after stage 1 and after the merge (means over
 the run's own queries, from the store), the FLOPs % of the full model those counts cost at
-the real 7B shape (:mod:`team_vla.bench.projection`), the success rate with its episode
+the real 7B shape (:mod:`team_vla.flops.projection`), the success rate with its episode
 count (from the store; a random-weight model's success says nothing about the method and
 the table says so), and with ``--latency`` the speed-up measured at the 7B shape on this
 machine (interleaved rounds against the full model in the same run; the labelled fallback
@@ -204,7 +204,7 @@ def run_ablation(
     from team_vla.eval.libero_env import make_env, simulator_versions
     from team_vla.eval.policy import build_policy
     from team_vla.eval.runner import run_eval, run_spec_for
-    from team_vla.bench.projection import flops_percent_7b
+    from team_vla.flops.projection import flops_percent_7b
     from team_vla.eval.report import aggregate
 
     rows = study_rows(study, plan.suite)

@@ -45,7 +45,7 @@ def seven_b_flops(specs: dict[str, Any], model: Any, plan: ModelPlan,
     own when it is the 7B, else each config's trace on a 32-layer probe (same token
     geometry, tiny width), priced at the 7B shape."""
     from team_vla.bench import harness
-    from team_vla.bench.projection import SEVEN_B_DEPTH, seven_b_model
+    from team_vla.flops.projection import SEVEN_B_DEPTH, seven_b_model
 
     big = seven_b_model()
     if plan.config == "full" and plan.layers is None:

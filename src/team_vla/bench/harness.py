@@ -18,7 +18,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from team_vla.bench.flops import team_method_flops, trace_flops
+from team_vla.flops.oft import team_method_flops, trace_flops
 from team_vla.bench.hardware import ModelPlan
 from team_vla.config import TeamConfig
 

@@ -6,7 +6,7 @@ not), the compressor switched per configuration, interleaved rounds after warm-u
 model as the same-run baseline. Per configuration: median and p90 of the query, the prefill
 and the decode time; the paired speed-up (median over rounds of full / config) of each; the
 prefill length and the keys each decode step reads per layer; FLOPs % of the full query at
-the real 7B shape from the recorded trace (``bench.openvla_flops``). On a CPU without native
+the real 7B shape from the recorded trace (``flops.openvla``). On a CPU without native
 bfloat16 the model runs float32 with ``layers`` decoder layers (default 4), labelled so.
 """
 
@@ -71,7 +71,7 @@ def run_openvla_bench(
     from dataclasses import replace
 
     from team_vla import OpenVLA, OpenVLAConfig
-    from team_vla.bench.openvla_flops import at_depth, openvla_analytic_flops, openvla_meta_model
+    from team_vla.flops.openvla import at_depth, openvla_analytic_flops, openvla_meta_model
     from team_vla.bench.harness import make_inputs, paired_ratio, p90
 
     cfg = base if base is not None else OpenVLAConfig.full_size()

@@ -120,7 +120,7 @@ def summarize(store: ResultStore | MergedResults) -> dict[str, Any]:
 
 def _flops_7b(run: dict[str, Any], finished: list[Any]) -> float | None:
     """FLOPs % of the full model that the run's kept tokens would cost at the real 7B shape."""
-    from team_vla.bench.projection import run_flops_percent
+    from team_vla.flops.projection import run_flops_percent
 
     total = run["suite_total"]
     return run_flops_percent(run["method"], run["config"], run["model_id"], total["kept_stage1"],
@@ -211,7 +211,7 @@ def _table(rows: list[tuple[str, ...]], right: set[int]) -> list[str]:
 
 
 def _flops_text(run: dict[str, Any]) -> str:
-    from team_vla.bench.projection import pi0_family_of, uses_measured_lengths
+    from team_vla.flops.projection import pi0_family_of, uses_measured_lengths
 
     value = run.get("flops_percent_7b")
     family = pi0_family_of(run["model_id"])
@@ -230,7 +230,7 @@ def _flops_text(run: dict[str, Any]) -> str:
 
 def format_report(summary: dict[str, Any], name_width: int = 48) -> str:
     """Human-readable tables: one per run, then a one-line-per-run comparison."""
-    from team_vla.bench.projection import pi0_family_of
+    from team_vla.flops.projection import pi0_family_of
 
     if not summary["runs"]:
         return f"no runs in {summary['database']}"

@@ -17,8 +17,8 @@ from typing import Any, Sequence
 import torch
 from torch import nn
 
-from team_vla.bench.flops import llama_layer_flops, projector_flops, tower_dims, vit_flops
-from team_vla.bench.stage_flops import StageFlops, count_flops
+from team_vla.flops.oft import llama_layer_flops, projector_flops, tower_dims, vit_flops
+from team_vla.flops.stages import StageFlops, count_flops
 
 __all__ = [
     "openvla_meta_model",

@@ -1,6 +1,6 @@
 """FLOPs of one pi0 / pi0.5 query (``sample_actions``), per stage, at given token counts.
 
-Two independent counts that must agree (as :mod:`team_vla.bench.flops` for OpenVLA-OFT):
+Two independent counts that must agree (as :mod:`team_vla.flops.oft` for OpenVLA-OFT):
 :func:`pi0_analytic_flops` from closed forms (matmuls only, 2 FLOPs per multiply-add), and
 :func:`pi0_counted_flops`, ``FlopCounterMode`` over the model's own modules on the **meta**
 device. What one query computes (``docs/pi0.md``):
@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from team_vla.bench.stage_flops import StageFlops, count_flops, per_sample
+from team_vla.flops.stages import StageFlops, count_flops, per_sample
 
 __all__ = ["pi0_analytic_flops", "pi0_counted_flops", "pi0_trace_flops", "pi0_meta_model", "is_pi0"]
 

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from team_vla.bench.stage_flops import StageFlops, count_flops, per_sample  # noqa: F401  (StageFlops, count_flops: public here too)
+from team_vla.flops.stages import StageFlops, count_flops, per_sample  # noqa: F401  (StageFlops, count_flops: public here too)
 
 
 @dataclass(frozen=True)
@@ -204,10 +204,10 @@ def trace_flops(
     computed queries still attend to every cached key. Empty or None = the queries themselves.
     ``mlp_len_per_layer`` (``last_stats.mlp_len_per_layer``) prices each MLP at the tokens it
     ran on (ToMe merges between attention and MLP). Empty or None = the layer's input.
-    A pi0 / pi0.5 model is priced by :func:`team_vla.bench.pi0_flops.pi0_trace_flops` (its
+    A pi0 / pi0.5 model is priced by :func:`team_vla.flops.pi0.pi0_trace_flops` (its
     two valid LIBERO views; the prefix's last layer computes K/V only).
     """
-    from team_vla.bench.pi0_flops import is_pi0, pi0_trace_flops
+    from team_vla.flops.pi0 import is_pi0, pi0_trace_flops
 
     if is_pi0(model):
         return pi0_trace_flops(model, seq_len_per_layer, sample, kv_len_per_layer, mlp_len_per_layer)

@@ -6,7 +6,7 @@ tokens a method keeps on its own queries; its latency says nothing about the 7B 
 shape: the method's per-layer token schedule, rebuilt from the two counts a run stores
 (visual tokens entering layer 0, and after the method's mid-backbone cut) and the layer
 where the cut happens (its options, moved from the run's depth to 32 layers), through
-:func:`team_vla.bench.flops.trace_flops` on a meta-device 7B (vision towers included,
+:func:`team_vla.flops.oft.trace_flops` on a meta-device 7B (vision towers included,
 TEAM's own matmuls included).
 
 A run at the 7B depth itself (a real checkpoint, or a random model with 32 layers) stores
@@ -25,7 +25,7 @@ from __future__ import annotations
 import functools
 from typing import Any, Sequence
 
-from team_vla.bench.flops import team_method_flops, trace_flops
+from team_vla.flops.oft import team_method_flops, trace_flops
 
 #: decoder layers of the 7B backbone the published layer indices refer to
 SEVEN_B_DEPTH = 32
@@ -38,7 +38,7 @@ _STAGE1_ONLY = ("none", "random", "uniform")
 @functools.lru_cache(maxsize=1)
 def seven_b_model() -> Any:
     """OpenVLA-OFT at the 7B shape on the meta device (no memory, no weights)."""
-    from team_vla.bench.flops import oft_meta_model
+    from team_vla.flops.oft import oft_meta_model
     from team_vla.models.openvla_oft import OFTConfig
 
     return oft_meta_model(OFTConfig.full_size())
@@ -180,7 +180,7 @@ def pi0_family_of(model_id: str) -> str | None:
 @functools.lru_cache(maxsize=2)
 def pi0_full_model(family: str) -> Any:
     """pi0 (``pi0_libero``'s shape) or pi0.5 (``pi05_libero``'s) at full size on the meta device."""
-    from team_vla.bench.pi0_flops import pi0_meta_model
+    from team_vla.flops.pi0 import pi0_meta_model
     from team_vla.models.pi0 import Pi0Config
 
     return pi0_meta_model(Pi0Config.pi05() if family == "pi05" else Pi0Config.pi0())
@@ -193,7 +193,7 @@ def pi0_flops_percent(family: str, method: str, config: dict[str, Any], kept_sta
     camera slot dropped, which is exact); SigLIP on the valid views, the prefix, the expert's
     steps over the compressed keys and TEAM's own matmuls included. None without measured lengths
     of the real depth (18)."""
-    from team_vla.bench.pi0_flops import pi0_trace_flops
+    from team_vla.flops.pi0 import pi0_trace_flops
 
     model = pi0_full_model(family)
     depth = model.config.vlm.depth
@@ -227,7 +227,7 @@ def run_depth_of(model_id: str) -> int | None:
     ``random:tiny:seed=S`` is the tiny preset (2 layers) unless it carries ``:layers=N``;
     a checkpoint folder is the 7B (32); pi0 runs (``[openpi-libero]``, ``[pi0;...]``,
     ``[pi05;...]``) and original-OpenVLA runs (``[openvla]``, priced by
-    ``bench.openvla_flops``) are another model.
+    ``flops.openvla``) are another model.
     """
     if "[openvla]" in model_id:
         return None
@@ -266,7 +266,7 @@ def run_flops_percent(method: str, config: dict[str, Any], model_id: str, kept_s
     if "[openvla]" in model_id:  # the original OpenVLA: prefill + 6 decode steps at its own 7B shape
         if kept_stage1 is None or not (layer_lengths or {}).get("seq"):
             return None
-        from team_vla.bench.openvla_flops import openvla_flops_percent_7b
+        from team_vla.flops.openvla import openvla_flops_percent_7b
 
         return openvla_flops_percent_7b(dict(layer_lengths or {}), kept_stage1)
     depth = run_depth_of(model_id)

@@ -1,5 +1,5 @@
 """Per-stage FLOPs of one forward pass and FlopCounterMode counting: shared by every model's
-FLOPs model (:mod:`team_vla.bench.flops` for OpenVLA-OFT, :mod:`team_vla.bench.pi0_flops`)."""
+FLOPs model (:mod:`team_vla.flops.oft` for OpenVLA-OFT, :mod:`team_vla.flops.pi0`)."""
 
 from __future__ import annotations
 
