@@ -5,10 +5,11 @@ traceback (set ``TEAM_VLA_DEBUG=1`` to see one); an interrupted eval (Ctrl-C, SI
 exits 130 and resumes when the same command is rerun.
 
 Layout (imports point down only): :mod:`team_vla.cli.common` (``CliError``, exit codes,
-the shared argument checks) at the bottom; the subcommands above it
-(:mod:`~team_vla.cli.eval_command`, :mod:`~team_vla.cli.report_command`, ``quickstart``,
-``serve``, ``viz``, ``ablate``, ``bench``), each in its own module with a
-``register(subparsers)``; this parser on top. A subcommand module never imports this one.
+the shared argument checks) at the bottom; the subcommands above it, one module each with a
+``register(subparsers)`` (``cli/<name>_command.py``: eval, report, quickstart, serve, viz,
+ablate, bench; eval's ``--ray`` and ``--server`` parts in ``cli/eval_ray.py`` and
+``cli/eval_server.py``); this parser on top. A subcommand module never imports this one,
+and nothing below ``cli/`` imports ``cli/`` (``tests/test_import_graph.py``).
 """
 
 from __future__ import annotations

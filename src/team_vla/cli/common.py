@@ -1,9 +1,9 @@
 """The bottom of the command line: its error type, exit codes and the argument checks every
 subcommand shares.
 
-It imports nothing of the command line above it, so subcommand modules anywhere in the
-package (``bench/command.py``, ``serve/cli.py``, ...) import from here and the parser in
-:mod:`team_vla.cli` imports them: every arrow points down.
+It imports nothing of the command line above it, so the subcommand modules beside it
+(``cli/bench_command.py``, ``cli/serve_command.py``, ...) import from here and the parser in
+:mod:`team_vla.cli` imports them: every arrow points down. Nothing below ``cli/`` imports it.
 """
 
 from __future__ import annotations
