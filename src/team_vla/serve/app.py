@@ -30,6 +30,7 @@ from typing import Any, AsyncIterator, Awaitable, Callable
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
 from team_vla.serve.engine import Answer, Batcher, DeadlineExceeded, ModelError, QueueFull
@@ -152,7 +153,10 @@ def create_app(
             await asyncio.get_running_loop().run_in_executor(None, batcher.stop, drain_s)
             pool.shutdown(wait=False, cancel_futures=True)
 
-    app = FastAPI(title="team-vla policy server", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
+    # redirect_slashes=False: starlette answers ``POST /act/`` with a 307 whose Location echoes
+    # the client's Host header; a wrong path is a 404 here
+    app = FastAPI(title="team-vla policy server", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None,
+                  redirect_slashes=False)
     if token is not None:
         app.add_middleware(BearerAuth, token=token)
 
@@ -232,6 +236,13 @@ def create_app(
         the batcher's thread, in order with the episode's queries; ``{"observed": true}``."""
         done = await run(request, observe=True)
         return done if isinstance(done, Response) else JSONResponse({"observed": True})
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        """Routing's own 404 / 405 in our error shape (FastAPI's is ``{"detail": ...}``)."""
+        field = "method" if exc.status_code == 405 else "path"
+        text = f"{request.method} {request.url.path[:200]}: {exc.detail}"
+        return _error(RequestError(field, text, status=exc.status_code), getattr(exc, "headers", None))
 
     @app.exception_handler(Exception)
     async def internal(_: Request, exc: Exception) -> JSONResponse:

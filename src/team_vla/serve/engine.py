@@ -28,7 +28,7 @@ import math
 import threading
 import time
 import uuid
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
@@ -100,19 +100,46 @@ class DeadlineExceeded(RuntimeError):
 
 
 def held_bytes(compressor: Compressor) -> int:
-    """Bytes a compressor holds between frames: what the method reports
-    (``stats.state_bytes``), else the tensors and arrays among its attributes."""
+    """Bytes a compressor holds between frames: every tensor storage and array buffer it
+    reaches (its attributes, their containers and objects, its stats), each counted once and
+    whole (a view holds its whole storage), or what the method reports
+    (``stats.state_bytes``) where that is more. Modules are skipped (shared weights are no
+    episode's state)."""
     reported = getattr(compressor.stats, "state_bytes", None)
-    if reported:
-        return int(sum(reported))
-    total = 0
-    for value in vars(compressor).values():
-        for item in value if isinstance(value, (list, tuple)) else (value,):
-            if isinstance(item, torch.Tensor):
-                total += item.numel() * item.element_size()
-            elif isinstance(item, np.ndarray):
-                total += item.nbytes
-    return total
+    return max(int(sum(reported)) if reported else 0, reachable_bytes(compressor))
+
+
+def reachable_bytes(root: Any) -> int:
+    """The tensor storages and numpy buffers reachable from ``root``, each counted once."""
+    seen: set[int] = set()
+    buffers: dict[Any, int] = {}
+    stack = [root]
+    while stack:
+        value = stack.pop()
+        if id(value) in seen or value is None or isinstance(value, (str, bytes, int, float, bool, type)):
+            continue
+        seen.add(id(value))
+        if isinstance(value, torch.Tensor):
+            storage = value.untyped_storage()
+            key = ("t", storage.data_ptr() or id(storage), value.device)
+            buffers[key] = max(buffers.get(key, 0), storage.nbytes())
+        elif isinstance(value, np.ndarray):
+            base = value
+            while isinstance(base.base, np.ndarray):
+                base = base.base
+            buffers[("a", id(base))] = base.nbytes
+        elif isinstance(value, torch.nn.Module):
+            continue
+        elif isinstance(value, dict):
+            stack.extend(value.keys())
+            stack.extend(value.values())
+        elif isinstance(value, (list, tuple, set, frozenset, deque)):
+            stack.extend(value)
+        else:
+            stack.extend(getattr(value, "__dict__", {}).values())
+            stack.extend(getattr(value, slot) for slot in getattr(type(value), "__slots__", ()) if
+                         isinstance(slot, str) and hasattr(value, slot))
+    return sum(buffers.values())
 
 
 @dataclass
@@ -187,6 +214,13 @@ class Sessions:
                 break
             self._drop(ep, f"idle for {idle:.0f} s, over the --state-ttl-s of {self.ttl_s:g} s")
             self.expired += 1
+
+    def next_expiry_s(self, now: float | None = None) -> float | None:
+        """Seconds until the least recently used episode passes its idle bound (None: none held)."""
+        if not self._table:
+            return None
+        now = self.clock() if now is None else now
+        return max(0.0, next(iter(self._table.values())).last_used + self.ttl_s - now)
 
     def _bound(self, keep: str | None) -> None:
         while len(self._table) > self.max_sessions:
@@ -406,7 +440,9 @@ class Batcher:
                     self._purge()
                     if self._pending or self._stopping:
                         break
-                    self._cond.wait()
+                    # idle: wake when the oldest episode's state expires, so that it is freed
+                    # by time, not only when the next request with an episode id arrives
+                    self._cond.wait(self._expire_idle())
                 if not self._pending:
                     return  # stopping and drained
                 while len(self._pending) < self.max_batch and not self._stopping:
@@ -420,6 +456,13 @@ class Batcher:
                 batch = self._take()
             if batch:
                 self._run(batch)
+
+    def _expire_idle(self) -> float | None:
+        """Drop the episodes past their idle bound; the seconds until the next one is due."""
+        sessions = self.engine.sessions
+        sessions.expire()
+        due = sessions.next_expiry_s()
+        return None if due is None else due + 0.01
 
     def _live(self, batch: list[_Item]) -> list[_Item]:
         """The items still worth a forward: not cancelled, not past their deadline, and (for

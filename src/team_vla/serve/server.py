@@ -13,6 +13,7 @@ a second signal exits at once. A connection must deliver its request headers wit
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -205,6 +206,21 @@ def timed_protocol(header_timeout_s: float) -> type:
         def connection_lost(self, exc: Exception | None) -> None:
             self._disarm()
             super().connection_lost(exc)
+
+        def send_400_response(self, msg: str) -> None:
+            """uvicorn's answer to what h11 cannot parse, in our JSON error shape (its own is text)."""
+            import h11
+
+            body = json.dumps({"error": msg, "field": "request"}).encode("ascii")
+            headers = [(b"content-type", b"application/json"), (b"connection", b"close"),
+                       (b"content-length", str(len(body)).encode("ascii"))]
+            try:
+                for event in (h11.Response(status_code=400, headers=headers, reason=b"Bad Request"), h11.Data(data=body),
+                              h11.EndOfMessage()):
+                    self.transport.write(self.conn.send(event))
+            except h11.LocalProtocolError:  # h11 is past the point of answering: just close
+                pass
+            self.transport.close()
 
         def _head_timed_out(self) -> None:
             self._head_timer = None

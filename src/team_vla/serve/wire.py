@@ -17,16 +17,19 @@ Facts taken from the official server and the ``json-numpy`` library (our own cod
 Extensions (ignored by the official client, which never sends them): ``episode`` (a str
 or int id), ``reset`` (bool), ``unnorm_key`` (str) and ``image_mode`` (``"prepared"``: the
 official client's 224 x 224 frames, already rotated and resized; ``"raw"``: frames as the
-LIBERO env renders them). Every violation is a
-:class:`RequestError` naming the field, turned into a 4xx by the app.
+LIBERO env renders them). A key that is neither the payload's nor an extension is refused
+(a misspelt ``"epsiode"`` would otherwise make every frame a fresh episode). Every
+violation is a :class:`RequestError` naming the field, turned into a 4xx by the app.
 """
 
 from __future__ import annotations
 
 import base64
 import binascii
+import difflib
 import json
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,12 +46,20 @@ MAX_INT_DIGITS = 40  # a JSON integer longer than this is refused (Python's int(
 #: a body whose arrays are nested JSON lists (not json-numpy) may be at most this big: such
 #: text costs ~20x more to parse than its base64 (a 13.8 MiB one took 6 s)
 MAX_LIST_BODY = 4 * 2**20
-_LIST_BRACKETS = 4096  # more '[' than this: the body carries nested-list arrays
+_LIST_BRACKETS = 4096  # more '[' or ',' than this: the body carries nested-list arrays
+_MAX_LIST_AXES = 3
+_MAX_CHANNELS = 4
 IMAGE_MODES = ("prepared", "raw")
+#: the official OFT payload's keys beside its camera views (``full_image``, ``wrist_image``)
+OFT_KEYS = ("state", "instruction")
 #: our keys beside the official payload's
 EXTENSION_KEYS = ("episode", "reset", "unnorm_key", "image_mode")
 #: dtypes an encoded array may carry (numbers and bools only: no objects, no strings)
 _ALLOWED_KINDS = frozenset("biuf")
+#: what a dtype text may look like before numpy is asked: a byte order and a type code or a
+#: plain name (``"|u1"``, ``"<f8"``, ``"uint8"``, ``"float32"``, ``"bool"``, ``"?"``)
+_DTYPE_TEXT = re.compile(r"[<>|=]?[A-Za-z?][A-Za-z0-9]{0,15}")
+_MAX_DTYPE_TEXT = 16
 
 
 def _printable(text: str) -> str:
@@ -75,16 +86,27 @@ def encode_array(arr: np.ndarray, key: str = NUMPY_KEY) -> dict[str, Any]:
     return {key: base64.b64encode(a.tobytes()).decode("ascii"), "dtype": a.dtype.str, "shape": list(a.shape)}
 
 
+def parse_dtype(text: str, field: str) -> np.dtype:
+    """The number dtype ``text`` names (``"|u1"``, ``"<f8"``, ``"bool"``...), or a
+    :class:`RequestError` naming the field. ``np.dtype`` raises TypeError, ValueError,
+    SyntaxError or UnicodeEncodeError on hostile text (``"(-1,)u1"``, ``"u1,,"``, ``"\\ud800"``)
+    and builds a subarray type from ``"(1000000000000,)u1"``: only short plain names are asked."""
+    if len(text) > _MAX_DTYPE_TEXT or not _DTYPE_TEXT.fullmatch(text):
+        raise RequestError(field, f"dtype {_printable(text[:40])!r} is not a number type (expected e.g. '|u1' or '<f8')")
+    try:
+        dtype = np.dtype(text)
+    except (TypeError, ValueError, SyntaxError, UnicodeError) as e:
+        raise RequestError(field, f"unknown dtype {text!r}") from e
+    if dtype.kind not in _ALLOWED_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+        raise RequestError(field, f"dtype {text!r} is not a number type (expected e.g. '|u1' or '<f8')")
+    return dtype
+
+
 def _decode_array(obj: dict[str, Any], field: str, key: str) -> np.ndarray:
     data, dtype_text, shape = obj.get(key), obj.get("dtype"), obj.get("shape")
     if not isinstance(data, str) or not isinstance(dtype_text, str) or not isinstance(shape, list):
         raise RequestError(field, f"an encoded array needs {key!r} (base64 str), 'dtype' (str) and 'shape' (list)")
-    try:
-        dtype = np.dtype(dtype_text)
-    except TypeError as e:
-        raise RequestError(field, f"unknown dtype {dtype_text!r}") from e
-    if dtype.kind not in _ALLOWED_KINDS or dtype.fields is not None or dtype.subdtype is not None:
-        raise RequestError(field, f"dtype {dtype_text!r} is not a number type (expected e.g. '|u1' or '<f8')")
+    dtype = parse_dtype(dtype_text, field)
     if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape) or len(shape) > 8:
         raise RequestError(field, f"shape must be a list of at most 8 non-negative ints, got {shape!r}")
     try:
@@ -159,7 +181,7 @@ class ActRequest:
     images: tuple[np.ndarray, ...]  # uint8 (H, W, 3), in IMAGE_KEYS order
     state: np.ndarray  # float64 (proprio_dim,)
     instruction: str
-    episode: str | None = None
+    episode: str | int | None = None  # an int id and its digits as a str are two episodes
     reset: bool = False
     unnorm_key: str | None = None
     double_encoded: bool = False
@@ -178,18 +200,56 @@ def image_pixels(value: Any, field: str) -> np.ndarray:
         if arr.dtype != np.uint8:
             raise RequestError(field, f"dtype must be uint8 (raw 0..255 pixels), got {arr.dtype}")
     elif isinstance(value, list):
-        try:  # row by row: a long conversion would hold the GIL (and so the event loop) throughout
-            arr = np.stack([np.asarray(row) for row in value]) if value else np.asarray(value)
-        except ValueError as e:
-            raise RequestError(field, "nested lists must form a rectangular H x W x 3 array") from e
-        if arr.dtype.kind not in "iu" or (arr.size and (arr.min() < 0 or arr.max() > 255)):
-            raise RequestError(field, "a list image must hold integers in 0..255")
-        arr = arr.astype(np.uint8)
+        arr = _list_image(value, field)
     else:
         raise RequestError(field, f"expected an encoded uint8 array or nested lists, got {type(value).__name__}")
     if arr.ndim >= 2 and not (1 <= arr.shape[0] <= MAX_SIDE and 1 <= arr.shape[1] <= MAX_SIDE):
         raise RequestError(field, f"height and width must be in 1..{MAX_SIDE}, got {tuple(arr.shape)}")
     return arr
+
+
+def _list_shape(value: list, field: str) -> tuple[int, ...]:
+    """The shape nested lists claim (their first elements, down to a non-list), checked
+    against the bounds before anything is converted: at most 3 axes, height and width in
+    1..MAX_SIDE, channels at most 4."""
+    shape, v = [], value
+    while isinstance(v, list):
+        shape.append(len(v))
+        if len(shape) > _MAX_LIST_AXES:
+            raise RequestError(field, f"nested lists deeper than {_MAX_LIST_AXES} axes (an image is H x W x 3)")
+        if not v:
+            break
+        v = v[0]
+    bounds = (MAX_SIDE, MAX_SIDE, _MAX_CHANNELS)
+    if any(not 1 <= n <= bound for n, bound in zip(shape, bounds)):
+        raise RequestError(field, f"nested lists of shape {tuple(shape)}: height and width must be in 1..{MAX_SIDE}, "
+                                  f"channels in 1..{_MAX_CHANNELS}")
+    return tuple(shape)
+
+
+def _list_image(value: list, field: str) -> np.ndarray:
+    """A uint8 array from nested lists of JSON integers in 0..255, its shape bounded before any
+    conversion and every element's type checked: JSON ``true``/``false`` (Python bools) and
+    floats are refused, not turned into pixels 1/0."""
+    shape = _list_shape(value, field)
+
+    def rows(v: list, depth: int) -> None:  # rectangular, lists above the leaves, ints at them
+        if len(v) != shape[depth]:
+            raise RequestError(field, f"nested lists must form a rectangular array of shape {shape}: axis {depth} "
+                                      f"has a length {len(v)}")
+        if depth + 1 < len(shape):
+            for x in v:
+                if not isinstance(x, list):
+                    raise RequestError(field, f"nested lists must form a rectangular array of shape {shape}: found "
+                                              f"a {type(x).__name__} at axis {depth + 1}")
+                rows(x, depth + 1)
+        elif not all(type(x) is int and 0 <= x <= 255 for x in v):
+            bad = next(x for x in v if not (type(x) is int and 0 <= x <= 255))
+            what = "a JSON boolean" if isinstance(bad, bool) else f"{type(bad).__name__} {bad!r}"[:60]
+            raise RequestError(field, f"a list image must hold integers in 0..255, found {what}")
+
+    rows(value, 0)
+    return np.asarray(value, dtype=np.uint8)
 
 
 def _image(value: Any, field: str) -> np.ndarray:
@@ -231,8 +291,22 @@ def _check_layout(payload: dict[str, Any], num_images: int, proprio_dim: int) ->
                                     "(a payload of another robot layout, e.g. ALOHA's, needs a model trained on it)")
 
 
+def check_keys(payload: dict[str, Any], allowed: tuple[str, ...], payload_name: str) -> None:
+    """Every key of ``payload`` is one of ``allowed``: an unknown key is a 422 naming it (a
+    misspelt ``"epsiode"`` or ``"unorm_key"`` ignored would be a silently wrong answer), with
+    the closest known key as a hint."""
+    for key in payload:
+        if key not in allowed:
+            close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise RequestError(key, f"not a field of the {payload_name} payload{hint}: expected {list(allowed)}")
+
+
 def _check_list_body(body: bytes) -> None:
-    if len(body) > MAX_LIST_BODY and body.count(b"[", 0, len(body)) > _LIST_BRACKETS:
+    """A big body of nested-list arrays is refused before it is parsed: its '[' count or, for
+    one flat list (``[0] * 7_500_000`` has one '['), its ',' count gives it away (a json-numpy
+    body has a handful of each: its arrays are base64 strings)."""
+    if len(body) > MAX_LIST_BODY and (body.count(b"[") > _LIST_BRACKETS or body.count(b",") > _LIST_BRACKETS):
         raise RequestError("body", f"{len(body)} bytes of nested-list arrays: such bodies are limited to "
                                    f"{MAX_LIST_BODY} bytes; send the arrays json-numpy encoded", status=413)
 
@@ -279,8 +353,18 @@ def decode_payload(payload: dict[str, Any]) -> tuple[dict[str, Any], str | None]
         raise RequestError("body", "JSON nested too deeply", status=400) from e
 
 
+def has_visible_text(text: str) -> bool:
+    """Whether ``text`` holds a character that shows: ``"\\x00"``, ``"\\u200b"`` (zero width)
+    or spaces alone are no task (Python's ``isprintable`` is false for control and format
+    characters, ``isspace`` true for every space)."""
+    return any(ch.isprintable() and not ch.isspace() for ch in text)
+
+
 def read_instruction(payload: dict[str, Any]) -> str:
     instruction = payload.get("instruction")
+    if isinstance(instruction, str) and instruction.strip() and not has_visible_text(instruction):
+        raise RequestError("instruction", "holds only control, format (zero-width) or space characters: expected "
+                                          "a task text")
     if not isinstance(instruction, str) or not instruction.strip():
         got = "missing" if instruction is None else f"got {type(instruction).__name__} {instruction!r}"[:80]
         raise RequestError("instruction", f"expected a non-empty task text (str); {got}")
@@ -293,7 +377,7 @@ def read_instruction(payload: dict[str, Any]) -> str:
 class Extensions:
     """The keys of ours beside an official payload (:data:`EXTENSION_KEYS`), checked."""
 
-    episode: str | None
+    episode: str | int | None
     reset: bool
     unnorm_key: str | None
     image_mode: str | None
@@ -306,9 +390,10 @@ def read_extensions(payload: dict[str, Any]) -> Extensions:
             raise RequestError("episode", f"an integer of {episode.digits} digits; an id has 1..{MAX_EPISODE_ID} characters")
         if isinstance(episode, bool) or not isinstance(episode, (str, int)):
             raise RequestError("episode", f"expected a str or int id, got {type(episode).__name__}")
-        episode = _text(str(episode), "episode")
-        if not 1 <= len(episode) <= MAX_EPISODE_ID:
-            raise RequestError("episode", f"id must have 1..{MAX_EPISODE_ID} characters, got {len(episode)}")
+        # an int id stays an int: episode 5 and episode "5" are two episodes (their state apart)
+        length = len(_text(episode, "episode")) if isinstance(episode, str) else len(str(episode))
+        if not 1 <= length <= MAX_EPISODE_ID:
+            raise RequestError("episode", f"id must have 1..{MAX_EPISODE_ID} characters, got {length}")
     reset = payload.get("reset", False)
     if not isinstance(reset, bool):
         raise RequestError("reset", f"expected true or false, got {reset!r}"[:120])
@@ -318,7 +403,7 @@ def read_extensions(payload: dict[str, Any]) -> Extensions:
     if unnorm_key is not None:
         _text(unnorm_key, "unnorm_key")
     image_mode = payload.get("image_mode")
-    if image_mode is not None and image_mode not in IMAGE_MODES:
+    if image_mode is not None and (not isinstance(image_mode, str) or image_mode not in IMAGE_MODES):
         raise RequestError("image_mode", f"expected one of {list(IMAGE_MODES)}, got {image_mode!r}"[:160])
     return Extensions(episode, reset, unnorm_key, image_mode)
 
@@ -327,6 +412,7 @@ def parse_request(body: bytes, *, num_images: int, proprio_dim: int) -> ActReque
     """Parse and validate one ``/act`` body (either encoding). Raises :class:`RequestError`."""
     payload, double = load_payload(body)
     _check_layout(payload, num_images, proprio_dim)
+    check_keys(payload, (*IMAGE_KEYS[:num_images], *OFT_KEYS, *EXTENSION_KEYS), "OpenVLA-OFT")
     payload, array_key = decode_payload(payload)
     images = tuple(_image(payload.get(k), k) for k in IMAGE_KEYS[:num_images])
     instruction = read_instruction(payload)
