@@ -1,4 +1,5 @@
-"""The package's import graph has no circle: every arrow between team_vla modules points down.
+"""The package's import graph has no circle: every arrow between team_vla modules points down,
+between its packages too, and nothing below ``cli/`` imports it.
 
 The graph is built from the source with ``ast``, counting every ``import`` and ``from ...
 import`` anywhere in a module (inside functions too: deferring an import into a function is
@@ -138,6 +139,64 @@ def test_nothing_below_the_command_line_imports_it() -> None:
     upward = {m: sorted(t for t in targets if t == "team_vla.cli" or t.startswith("team_vla.cli."))
               for m, targets in graph.items() if not (m == "team_vla.cli" or m.startswith("team_vla.cli."))}
     assert not {m: t for m, t in upward.items() if t}, "modules below cli/ that import it"
+
+
+def package_graph(graph: dict[str, set[str]], package: str = PACKAGE, depth: int = 2) -> dict[str, set[str]]:
+    """The module graph with each module replaced by its package ``depth`` names deep
+    (``depth=2``: ``team_vla.eval.runner`` -> ``team_vla.eval``; a module directly in the
+    package, ``team_vla.config``, is its own node; the package's ``__init__`` is ``team_vla``);
+    arrows inside one package drop out."""
+
+    def unit(module: str) -> str:
+        return ".".join(module.split(".")[:depth])
+
+    out: dict[str, set[str]] = {}
+    for module, targets in graph.items():
+        out.setdefault(unit(module), set()).update(unit(t) for t in targets)
+    return {u: targets - {u} for u, targets in out.items()}
+
+
+#: the layers of the guide's "Shape of the code", bottom first: an arrow between two of these
+#: packages points to the same layer or a lower one (a package not named here is held to
+#: the no-circle rule alone)
+LAYERS = (
+    {"team_vla.ops", "team_vla.config"},
+    {"team_vla.compress"},
+    {"team_vla.methods", "team_vla.models", "team_vla.graphs"},
+    {"team_vla.flops"},
+    {"team_vla.eval", "team_vla.serve", "team_vla.bench", "team_vla.viz"},
+    {"team_vla.cli"},
+)
+
+
+def test_the_packages_import_each_other_without_a_circle() -> None:
+    graph = import_graph()
+    for depth in (2, 3):  # the layers (team_vla.eval), and the families' folders (team_vla.models.pi0)
+        packages = package_graph(graph, depth=depth)
+        assert {"team_vla.cli", "team_vla.eval", "team_vla.flops"} <= set(packages)
+        found = cycles(packages)
+        assert not found, f"package circles at depth {depth} (a -> b: a module of a imports one of b):\n" + "\n".join(
+            " -> ".join(c) for c in found)
+
+
+def test_packages_import_only_their_own_layer_or_lower_ones() -> None:
+    rank = {package: i for i, layer in enumerate(LAYERS) for package in layer}
+    graph = import_graph()
+    upward = sorted(
+        f"{module} -> {target}" for module, targets in graph.items() for target in targets
+        if (a := ".".join(module.split(".")[:2])) in rank and (b := ".".join(target.split(".")[:2])) in rank
+        and rank[b] > rank[a]
+    )
+    assert not upward, "imports that point up a layer:\n" + "\n".join(upward)
+
+
+def test_the_package_check_finds_a_circle_its_modules_do_not_have(tmp_path: Path) -> None:
+    _write(tmp_path, {"pkg/__init__.py": "", "pkg/a/__init__.py": "", "pkg/b/__init__.py": "",
+                      "pkg/a/x.py": "from pkg.b.y import f\n", "pkg/b/y.py": "f = 1\n",
+                      "pkg/b/z.py": "from pkg.a.w import g\n", "pkg/a/w.py": "g = 1\n"})
+    graph = import_graph(tmp_path, "pkg")
+    assert cycles(graph) == []  # module by module every arrow points down
+    assert cycles(package_graph(graph, "pkg")) == [["pkg.a", "pkg.b", "pkg.a"]]
 
 
 def _write(root: Path, files: dict[str, str]) -> None:
