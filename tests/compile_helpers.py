@@ -17,6 +17,7 @@ from team_vla.graphs import eager_forward
 from team_vla.models.openvla import OpenVLA, OpenVLAConfig
 from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
 
+from bounds import reordered_rel_l2
 from methods_helpers import INSTRUCTIONS, frames
 
 DEPTH = 4
@@ -100,7 +101,12 @@ def rel_l2(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).norm() / b.norm().clamp_min(1e-30))
 
 
-def assert_same(compiled: list[dict], eager: list[dict], tol: float = 1e-5) -> None:
+#: compiled vs eager float32: the same sums, fused and reordered by the backend, through DEPTH layers
+#: and the head's 2 blocks, the widest over max(BUCKETS) keys (bounds.py: 6 * 32 * 2**-24 = 1.1e-5)
+REORDERED = reordered_rel_l2(DEPTH + 2, max(BUCKETS))
+
+
+def assert_same(compiled: list[dict], eager: list[dict], tol: float = REORDERED) -> None:
     for c, e in zip(compiled, eager):
         assert rel_l2(c["actions"], e["actions"]) <= tol
         if "ids" in e:

@@ -18,7 +18,7 @@ from team_vla.compress.segments import plan_layers
 from team_vla.graphs import compile_counters
 
 from compile_helpers import (
-    DEPTH, METHODS, TEMPORAL, assert_same, attach, compiled_tiny, episode, queries, rel_l2, result,
+    DEPTH, METHODS, REORDERED, TEMPORAL, assert_same, attach, compiled_tiny, episode, queries, rel_l2, result,
 )
 from methods_helpers import single
 
@@ -90,5 +90,5 @@ def test_batch_of_three_equals_three_singles_under_compile(family: str, name: st
     for b in range(3):
         attach(model, name)  # fresh state: each single draws as its batch row did
         alone = result(model, single(batch, b))
-        assert rel_l2(together["actions"][b], alone["actions"][0]) <= 1e-5
+        assert rel_l2(together["actions"][b], alone["actions"][0]) <= REORDERED  # another batch: reordered sums
         assert together["kept"][b : b + 1] == alone["kept"]  # TEAM's kept patches (none keeps no list)

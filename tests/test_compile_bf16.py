@@ -37,7 +37,11 @@ def test_compiled_bfloat16_stays_within_eager_bfloat16s_gap_to_float32(name: str
     assert bf16._graphs.met, "the compiled episode ran no layer run through a graph"
     for r, e, c in zip(reference, eager, compiled):
         bf16_gap = rel_l2(e["actions"], r["actions"])
+        # bf16 stores every activation to 2**-9 relative: a few such roundings per layer over 4 layers and
+        # the head give percents (0.014-0.022 measured); 0.1 leaves room, a wrong kernel gives O(1)
         assert 0 < bf16_gap < 0.1  # bf16 rounding is visible, and small
+        # compiled bf16 is another bf16 rounding of the same float32 function: its gap is eager bf16's own
+        # size (two independent roundings of one size differ by up to sqrt(2) of it: 1.5)
         assert rel_l2(c["actions"], e["actions"]) <= 1.5 * bf16_gap
         assert rel_l2(c["actions"], r["actions"]) <= 1.5 * bf16_gap
         assert c["kept"] == e["kept"]

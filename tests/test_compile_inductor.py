@@ -1,5 +1,5 @@
 """The compiled forward with inductor (issue 18 step 3) on the CPU: the graphs compile with
-``fullgraph=True`` (a graph break raises), compiled == eager (float32 rel. L2 <= 1e-5) with
+``fullgraph=True`` (a graph break raises), compiled == eager (float32 rel. L2 within tests/bounds.py's reordered-sum bound) with
 the same kept tokens, per model family.
 
 All marked slow (CI's last pass runs them): inductor compiles each graph's C++ code, and

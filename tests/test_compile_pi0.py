@@ -1,6 +1,6 @@
 """pi0's compiled forward (issue 18 step 3): the SigLIP tower + projector, each hook-free run of
 prefix layers and one denoising step of the action expert, each ``torch.compile(fullgraph=True)``
-(a graph break raises); compiled == eager (float32 rel. L2 <= 1e-5) with the same kept tokens
+(a graph break raises); compiled == eager (float32 rel. L2 within the reordered-sum bound, tests/bounds.py) with the same kept tokens
 and layer widths, and a batch of 3 equals 3 singles under compile.
 
 Every method pi0 takes is traced with dynamo's "eager" backend (tracing and guards, no code
@@ -23,6 +23,8 @@ from team_vla.compress.api import registry
 from team_vla.graphs import compile_counters, eager_forward
 from team_vla.models.pi0.config import Pi0Config
 from team_vla.models.pi0.model import Pi0
+
+from bounds import reordered_rel_l2
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -75,6 +77,12 @@ def run(model: Pi0, query: dict[str, torch.Tensor]) -> dict[str, Any]:
     return {"actions": actions, "kept": stats.kept_patches, "seq": stats.seq_len_per_layer}
 
 
+#: pi0's actions pass the prefix's DEPTH layers once and the expert's DEPTH layers at each of the ten
+#: Euler steps, each adding its own rounding; the widest sum runs over the largest bucket, 1024 keys
+#: (bounds.py: 22 * 32 * 2**-24 = 4.2e-5)
+REORDERED = reordered_rel_l2(DEPTH + 10 * DEPTH, 1024)
+
+
 def rel_l2(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).norm() / b.norm().clamp_min(1e-30))
 
@@ -88,7 +96,7 @@ def check_compiled_equals_eager(model: Pi0, name: str) -> None:
     before = compile_counters()
     out = run(model, query)
     assert compile_counters()["graph_breaks"] == before["graph_breaks"] == 0
-    assert rel_l2(out["actions"], eager["actions"]) <= 1e-5
+    assert rel_l2(out["actions"], eager["actions"]) <= REORDERED
     assert out["kept"] == eager["kept"] and out["seq"] == eager["seq"]
     names = {code.co_name for code in model._graphs._codes}
     assert {"vision", "denoise"} <= names  # the tower and the denoising step ran as graphs
@@ -114,7 +122,7 @@ def test_compiled_batch_of_three_equals_three_singles(name: str) -> None:
     for i in range(3):
         attach(model, name)
         singles.append(run(model, {k: v[i : i + 1] for k, v in batch.items()}))
-    assert rel_l2(together["actions"], torch.cat([s["actions"] for s in singles])) <= 1e-5
+    assert rel_l2(together["actions"], torch.cat([s["actions"] for s in singles])) <= REORDERED
     if name == "team":
         assert together["kept"] == [s["kept"][0] for s in singles]
 
@@ -127,7 +135,7 @@ def test_prefix_is_padded_to_the_bucket_and_that_changes_no_action() -> None:
     model.buckets = (64, 128, 256, 512, 576, 1024)
     padded = model.sample_actions(**query)
     # float32 noise through ten Euler steps (masked keys change the attention's summation): 3.5e-6 measured
-    assert rel_l2(padded, plain["actions"]) <= 1e-5
+    assert rel_l2(padded, plain["actions"]) <= REORDERED
     assert model.last_stats.kept_patches == plain["kept"] and model.last_stats.seq_len_per_layer == plain["seq"]
 
 

@@ -118,7 +118,7 @@ def test_a_merge_before_the_mlp_runs_per_row_in_a_rowwise_batch() -> None:
     for b in range(2):
         team_vla.compress(model, ToMeOptions(r=30))
         alone = model.forward_tokens(**single(x, b)).normalized_actions
-        torch.testing.assert_close(batched[b : b + 1], alone, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(batched[b : b + 1], alone, rtol=1e-4, atol=1e-5)  # batch vs single: reordered float32 sums (tests/bounds.py: well under 1e-5 rel. for these depths); rtol 10x for the smallest entries
         assert [m[0] for m in model.last_stats.mlp_len_per_layer] == [m[b] for m in mlp]
         assert [s[b] - m[b] for s, m in zip(seq, mlp)] == [30, 30, 30]
     team_vla.compress(model, None)

@@ -105,7 +105,7 @@ def test_observations_and_actions_follow_the_protocol_on_real_frames(golden_dir:
     state = golden["libero_spatial_state"]  # eef pos (3), eef quat xyzw (4), gripper qpos (2)
     expected = np.concatenate([state[:3], P.quat2axisangle(state[3:7]), state[7:9]])
     assert first.proprio.shape == (8,) and first.proprio.dtype == np.float64
-    np.testing.assert_allclose(first.proprio, expected, atol=1e-6)
+    np.testing.assert_allclose(first.proprio, expected, atol=1e-6)  # the golden state is float32 (ulp 6e-8 at 1)
     # the second query sees the robot after the 8 executed actions
     assert not np.allclose(policy.inputs[1].proprio, first.proprio)
 

@@ -31,6 +31,7 @@ def test_quat2axisangle_recovers_axis_times_angle(axis: tuple[float, ...], angle
     a = np.asarray(axis, dtype=np.float64)
     a /= np.linalg.norm(a)
     q = np.concatenate([a * math.sin(angle / 2), [math.cos(angle / 2)]])  # x, y, z, w
+    # float64 throughout; acos near angle ~ pi loses digits (1e-3 from pi: ~1e-13 relative), 1e-6 is ample
     np.testing.assert_allclose(P.quat2axisangle(q), a * angle, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(P.quat2axisangle(q), _axis_angle_reference(q), rtol=1e-9, atol=1e-12)
 
@@ -53,7 +54,7 @@ def test_proprio_is_pos_axisangle_gripper() -> None:
     }
     state = P.proprio_from_obs(obs)
     assert state.shape == (P.PROPRIO_DIM,) and state.dtype == np.float64
-    np.testing.assert_allclose(state, [0.1, -0.2, 1.05, 0.0, 0.0, 0.5, 0.039, -0.038], atol=1e-12)
+    np.testing.assert_allclose(state, [0.1, -0.2, 1.05, 0.0, 0.0, 0.5, 0.039, -0.038], atol=1e-12)  # float64: ulps
     with pytest.raises(ValueError, match="robot0_gripper_qpos"):
         P.proprio_from_obs({P.EEF_POS_KEY: np.zeros(3), P.EEF_QUAT_KEY: quat})
 

@@ -66,7 +66,7 @@ def test_libero_spatial_task5_seats_its_bowl_on_the_ramekin(spatial_task5_env) -
     assert np.linalg.norm(bowl[:2] - ramekin[:2]) < 0.03, (bowl, ramekin)  # centred on the ramekin
     assert bowl[2] > ramekin[2] + 0.02, (bowl, ramekin)  # above it
     assert bowl[2] > table_bowl[2] + 0.01, (bowl, table_bowl)  # raised by the ramekin, not on the table
-    assert np.linalg.norm(later - bowl) < 2e-3, (bowl, later)  # at rest
+    assert np.linalg.norm(later - bowl) < 2e-3, (bowl, later)  # at rest (MuJoCo contact settling moves mm, a fall moves cm)
 
 
 def test_the_headless_gl_probe_leaves_a_live_display_working(spatial_task5_env) -> None:

@@ -48,7 +48,7 @@ def test_paper_table4_ratio_is_near_39_percent(full_meta) -> None:
     team.method = team_method_flops(26, 512, 196, 80, 26 + 56, 4096)
     ratio = team.total / full
     assert 0.35 < ratio < 0.46  # 43.5 % with vision included; the paper reports 39 %
-    assert team.method / team.total < 1e-3
+    assert team.method / team.total < 1e-3  # counted FLOPs (no rounding): TEAM's similarity work vs a 7B forward
 
 
 def test_analytic_equals_counted_tiny() -> None:

@@ -22,6 +22,7 @@ from team_vla.compress import loop
 from team_vla.compress.api import registry
 from team_vla.compress.layout import HostCounts, TokenLayout
 
+from bounds import reordered_rel_l2
 from methods_helpers import INSTRUCTIONS, batch_inputs, frames, single, small_model
 
 DEPTH = 8
@@ -126,6 +127,8 @@ def test_lazy_statistics_equal_reading_the_device_at_every_layer(model, name: st
 # ---------------------------------------------------------------------------- buckets
 #: a fine ladder for the check (the default ladder is docs/results.md's choice)
 LADDER = tuple(range(16, 1025, 16))
+#: the 6 layers of ``model6`` and the action head's 2 blocks, the widest sum over max(LADDER) keys
+PADDING_REL_L2 = reordered_rel_l2(6 + 2, max(LADDER))
 
 
 def _kept(out: Any) -> list[list[tuple[int, int, int]]]:
@@ -146,7 +149,11 @@ def model6():
 @pytest.mark.parametrize("name", _params(("none", "team", "tome")))
 def test_padding_to_buckets_changes_no_action_and_no_kept_set(model6, name: str) -> None:
     """Batch 3 and batch 1: the forward padded to the ladder (prompt and every shortened
-    sequence) gives the unpadded forward's actions (rel. L2 <= 1e-6) and kept tokens."""
+    sequence) gives the unpadded forward's actions and kept tokens. The actions differ by
+    float32 rounding alone: the masked attention over up to max(LADDER) keys sums in another
+    order than the unmasked one, through the 6 layers and the head's 2 blocks (bounds.py:
+    8 * sqrt(1024) * 2**-24 = 1.5e-5; measured 1.08e-6 on an AVX512-BF16 EPYC, where the
+    old bound 1e-6, taken from another CPU, failed)."""
     inputs = batch_inputs(model6, 3)
     cases = [single(inputs, 0)] if name in TEMPORAL else [inputs, single(inputs, 1)]
     for x in cases:
@@ -161,7 +168,7 @@ def test_padding_to_buckets_changes_no_action_and_no_kept_set(model6, name: str)
         model6.buckets = None
         plain, padded = results
         a, b = plain.normalized_actions, padded.normalized_actions
-        assert float((a - b).norm() / a.norm()) <= 1e-6, name
+        assert float((a - b).norm() / a.norm()) <= PADDING_REL_L2, name
         assert _kept(plain) == _kept(padded)
         width = padded.final_hidden_states.shape[1]
         if name not in ("vla_cache", "sparsevlm"):  # see their docstrings: they keep their own widths

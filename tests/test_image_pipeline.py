@@ -91,7 +91,7 @@ def test_rotate_180_maps_corners_and_is_an_involution():
 def test_resize_weights_are_normalised_and_keep_constants(in_size, out_size):
     starts, weights = im._resize_spans(in_size, out_size)
     assert weights.dtype == np.float32 and starts.shape == (out_size,)
-    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5)  # float32 taps (<= 30 terms) normalised: a few ulps of 1
     assert im._resize_spans(in_size, out_size)[1] is weights  # cached once per size pair
     frame = np.full((in_size, in_size, 3), 137, dtype=np.uint8)
     out = im.resize_lanczos3_antialias(frame, out_size)
@@ -139,7 +139,7 @@ def test_normalize_for_towers_values_and_order():
     rgb = np.array([1.0, 0.0, 0.2], dtype=np.float32)
     dino = (rgb - np.array(im.DINOV2_MEAN, np.float32)) / np.array(im.DINOV2_STD, np.float32)
     siglip = (rgb - 0.5) / 0.5
-    np.testing.assert_allclose(out[:, 0, 0].numpy(), np.concatenate([dino, siglip]), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(out[:, 0, 0].numpy(), np.concatenate([dino, siglip]), rtol=1e-6, atol=1e-6)  # one float32 affine map: an ulp or two
     assert torch.all(out == out[:, :1, :1])  # constant frame -> constant planes
 
 

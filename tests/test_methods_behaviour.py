@@ -283,6 +283,7 @@ def test_proportional_attention_equals_duplicated_keys() -> None:
     out3, _ = attn(three, cos3, sin3, (None, None))
     bias = torch.log(torch.tensor([[2.0, 1.0]], dtype=torch.float64))
     out2, _ = attn(two, cos2, sin2, key_padding_masks(torch.ones(1, 2, dtype=torch.bool), torch.float64, bias))
+    # float64 (unit roundoff 1.1e-16): the bias identity holds to a few hundred ulps
     torch.testing.assert_close(out2[0, 0], out3[0, 0], rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(out2[0, 1], out3[0, 2], rtol=1e-10, atol=1e-12)
     # the explicit-probability path agrees (FastV-style layers)
@@ -294,6 +295,7 @@ def test_tome_metric_is_the_pre_rope_key() -> None:
     k = torch.randn(2, 3, 7, 8)
     pos = torch.randint(0, 600, (2, 7))
     cos, sin = rope_cos_sin(pos, 8, 10000.0, torch.float32)
+    # both ways rotate by the same float32 angles: the round trip is exact but for cos^2 + sin^2 = 1 to a few ulps
     torch.testing.assert_close(unrotate_keys(apply_rope(k, cos, sin), pos, 10000.0), k, rtol=1e-4, atol=1e-4)
 
 

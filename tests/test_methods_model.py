@@ -81,7 +81,7 @@ def test_a_batch_of_three_equals_three_single_calls(model, inputs, key: str) -> 
     singles = [model.forward_tokens(**single(inputs, b)) for b in range(3)]
     single_lens = []
     for b, out in enumerate(singles):
-        torch.testing.assert_close(batched.normalized_actions[b], out.normalized_actions[0], rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(batched.normalized_actions[b], out.normalized_actions[0], rtol=1e-4, atol=1e-5)  # batch vs single: reordered float32 sums (tests/bounds.py: well under 1e-5 rel. for these depths); rtol 10x for the smallest entries
         real = batch_layout.valid[b]
         assert batch_layout.patches[b][real].tolist() == out.layout.patches[0].tolist()  # same kept set, same order
         assert batch_layout.views[b][real].tolist() == out.layout.views[0].tolist()

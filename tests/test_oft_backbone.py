@@ -104,8 +104,9 @@ def test_hook_order_and_shapes(tiny: OpenVLAOFT) -> None:
         ("after_attention", 1, (1, h, s, s)),
         ("end",),
     ]
+    # a float32 softmax row of s <= 600 terms sums to 1 within sqrt(s) * 2**-24 = 1.5e-6
     torch.testing.assert_close(rec.probs.sum(-1), torch.ones(1, h, s), rtol=0, atol=1e-5)
-    # the explicit-softmax layer gives the SDPA result
+    # the explicit-softmax layer gives the SDPA result (reordered float32 sums of 2 layers, tests/bounds.py: 6e-6)
     torch.testing.assert_close(out.final_hidden_states, base.final_hidden_states, rtol=1e-5, atol=1e-5)
     assert tiny.last_stats is rec.stats
     assert rec.stats.seq_len_per_layer == [[s], [s]]
@@ -143,7 +144,7 @@ def test_explicit_attention_with_padding_matches_sdpa(tiny: OpenVLAOFT) -> None:
         b = tiny.forward_tokens(ids, pv, pr, attention_mask=mask)
     finally:
         tiny.compressor = Compressor()
-    torch.testing.assert_close(a.normalized_actions, b.normalized_actions, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(a.normalized_actions, b.normalized_actions, rtol=1e-5, atol=1e-5)  # reordered sums, tests/bounds.py
 
 
 @pytest.mark.parametrize("layer", [None, 1])
@@ -161,7 +162,7 @@ def test_pruning_hooks_shrink_the_sequence_and_keep_the_readout(tiny: OpenVLAOFT
     assert stats.seq_len_per_layer == ([pruned, pruned] if layer is None else [full, pruned])
     assert batch.layout.count(Role.VISUAL).tolist() == [128] * 3
     assert batch.layout.readout_count.tolist() == [56] * 3
-    for i, one in enumerate(singles):  # keep sets differ per sample; batch == singles
+    for i, one in enumerate(singles):  # keep sets differ per sample; batch == singles (reordered sums, tests/bounds.py)
         torch.testing.assert_close(batch.normalized_actions[i], one.normalized_actions[0], rtol=1e-5, atol=1e-5)
     uncompressed = tiny.forward_tokens(ids, pv, pr, attention_mask=mask)
     assert not torch.allclose(uncompressed.normalized_actions, batch.normalized_actions)
@@ -240,12 +241,12 @@ def test_rope_and_rmsnorm_numerics() -> None:
     ang = pos.double()[..., None] * inv
     ref = torch.cat([ang, ang], -1)
     torch.testing.assert_close(cos.double(), ref.cos(), rtol=0, atol=8e-3)  # bf16 rounding of float32 cos
-    torch.testing.assert_close(rope_cos_sin(pos, 8, 10000.0, torch.float32)[1].double(), ref.sin(), rtol=0, atol=1e-5)
+    torch.testing.assert_close(rope_cos_sin(pos, 8, 10000.0, torch.float32)[1].double(), ref.sin(), rtol=0, atol=1e-5)  # float32 angles: 600 * 1 exact, 600 * 0.1 rounded by 60 * 2**-24 = 3.6e-6
     norm = RMSNorm(4, 1e-6).to(torch.bfloat16)
     x = torch.tensor([[3.0, 4.0, 0.0, 0.0]], dtype=torch.bfloat16)
     y = norm(x)
     assert y.dtype == torch.bfloat16
-    torch.testing.assert_close(y.float(), torch.tensor([[1.2, 1.6, 0.0, 0.0]]), rtol=1e-2, atol=1e-2)
+    torch.testing.assert_close(y.float(), torch.tensor([[1.2, 1.6, 0.0, 0.0]]), rtol=1e-2, atol=1e-2)  # bf16 output: 2**-8 relative of 1.6 = 6e-3
     assert key_padding_masks(torch.ones(2, 5, dtype=torch.bool), torch.float32) == (None, None)
     b, add = key_padding_masks(torch.tensor([[True, True, False]]), torch.float32)
     assert b.tolist() == [[[[True, True, False]]]] and add[0, 0, 0, 2] == torch.finfo(torch.float32).min

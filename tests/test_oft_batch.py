@@ -14,6 +14,8 @@ from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
 from team_vla.models.openvla_oft.config import TEMPLATE_SUFFIX
 from team_vla.models.openvla_oft.stats import LIBERO_KEYS
 
+#: batch vs single, float32: reordered sums of the 2-layer tiny model (tests/bounds.py: 4 * sqrt(600) *
+#: 2**-24 = 5.8e-6 relative), atol on O(1) actions
 TOL = dict(rtol=1e-5, atol=1e-5)
 
 
@@ -126,7 +128,7 @@ def test_predict_action_equals_the_low_level_pipeline(tiny: OpenVLAOFT) -> None:
         proc["attention_mask"], proc["instruction_mask"],
     )
     want = tiny.unnormalize_actions(out.normalized_actions[0].numpy(), "libero_goal_no_noops")
-    np.testing.assert_allclose(actions, want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(actions, want, rtol=0, atol=1e-12)  # the same float64 affine map: ulps of 1
     np.testing.assert_array_equal(actions[:, 6], out.normalized_actions[0, :, 6].double().numpy())  # gripper raw
     n_task = int(proc["instruction_mask"].sum())
     assert tiny.last_stats.visual_in == [512]
@@ -141,7 +143,7 @@ def test_predict_action_batch_equals_single_calls(tiny: OpenVLAOFT) -> None:
     assert batch.shape == (3, 8, 7)
     for i in range(3):
         one = tiny.predict_action(frames[i], texts[i], raw[i], unnorm_key="libero_10_no_noops")
-        np.testing.assert_allclose(batch[i], one, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(batch[i], one, **TOL)
 
 
 def test_predict_action_input_errors(tiny: OpenVLAOFT) -> None:
@@ -166,6 +168,7 @@ def test_statistics_maths_match_the_golden_inputs(small_checkpoint: Path, golden
     g = load_file(str(golden_dir / "small.safetensors"))
     assert model.resolve_unnorm_key() == "libero_spatial_no_noops"  # the only key
     norm = model.normalize_proprio(g["proprio_raw"].double().numpy())
+    # the golden values are float32 (7 digits): half an ulp of O(1) values is 6e-8; 1e-6 for the float32 stats
     np.testing.assert_allclose(norm, g["proprio"].double().numpy(), rtol=0, atol=1e-6)
     actions = model.unnormalize_actions(g["normalized_actions"].double().numpy())
     np.testing.assert_allclose(actions, g["actions"].double().numpy(), rtol=0, atol=1e-6)

@@ -59,7 +59,7 @@ def test_recipe_matches_weight_checks(golden_dir: Path) -> None:
         group, _, name = key.rpartition(":")
         t = recipe_tensor(name, shapes[(group or "vla", name)])
         assert list(t.shape) == chk["shape"]
-        assert abs(t.double().sum().item() - chk["sum"]) < 1e-6, key
+        assert abs(t.double().sum().item() - chk["sum"]) < 1e-6, key  # the same recipe in float64: exact but for the sum order
         assert t.flatten()[:4].tolist() == pytest.approx(chk["first4"], abs=1e-7)
 
 
@@ -90,6 +90,8 @@ def test_small_bfloat16_deviation(small_checkpoint: Path, golden_dir: Path) -> N
     rel_h = ((out.final_hidden_states.double() - ref_h).norm() / ref_h.norm()).item()
     print(f"\nbf16 vs golden float32 (small): normalized_actions rel L2 {rel:.3e} (max abs {mx:.3e}); "
           f"final_hidden_states rel L2 {rel_h:.3e}")
+    # bf16 stores each activation to 2**-9 relative; over the small model's layers that is percents, a
+    # wrong weight layout or missing scale is O(1)
     assert rel < 5e-2
     assert rel_h < 5e-2
 

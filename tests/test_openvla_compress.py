@@ -112,7 +112,7 @@ def test_openvla_a_batch_of_three_equals_three_singles(model, inputs, key: str) 
     team_vla.compress(model, None)
     for b, out in enumerate(singles):
         assert torch.equal(batched.generated_ids[b], out.generated_ids[0])
-        torch.testing.assert_close(batched.step_logits[b], out.step_logits[0], rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(batched.step_logits[b], out.step_logits[0], rtol=1e-4, atol=1e-4)  # reordered sums, tests/bounds.py; logits O(10)
         real = batched.layout.valid[b]
         assert batched.layout.patches[b][real].tolist() == out.layout.patches[0].tolist()
         assert batched.prefill_lengths[b] == out.prefill_lengths[0]  # decode positions: the uncompressed L

@@ -53,7 +53,7 @@ def test_openvla_prefill_is_causal(tiny: OpenVLA) -> None:
     a, b = _run(tiny, proc), _run(tiny, other)
     cut = 1 + 256 + proc["input_ids"].shape[1] - 3 - 1  # the changed token's position
     torch.testing.assert_close(a.prefill_final_hidden_states[:, :cut], b.prefill_final_hidden_states[:, :cut],
-                               rtol=0, atol=1e-6)
+                               rtol=0, atol=1e-6)  # causal: only kernel blocking differs (a few ulps)
     assert (a.prefill_final_hidden_states[:, cut:] - b.prefill_final_hidden_states[:, cut:]).abs().max() > 1e-3
 
 
@@ -92,7 +92,7 @@ def test_openvla_decode_is_the_cache_free_recompute(tiny: OpenVLA) -> None:
         layout = TokenLayout.from_segments([prefill_segments(roles + [Role.TEMPLATE] * j, 16)], grid=16)
         state = lm(SequenceState(x, torch.arange(n)[None], layout), Compressor())
         logits = tiny.language_model.lm_head(state.hidden[:, -1]).float()
-        torch.testing.assert_close(out.step_logits[:, j], logits, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(out.step_logits[:, j], logits, rtol=1e-4, atol=1e-4)  # cached vs recomputed: reordered sums (tests/bounds.py)
         assert n - 1 == out.prefill_lengths[0] + j - 1
 
 
@@ -109,7 +109,7 @@ def test_openvla_argmax_covers_the_padding_rows(tiny: OpenVLA) -> None:
 def test_openvla_bins_and_centres() -> None:
     centres = bin_centers(256)
     assert centres.shape == (255,) and centres[127] == 0.0
-    np.testing.assert_allclose(centres, -1 + (2 * np.arange(255) + 1) / 255, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(centres, -1 + (2 * np.arange(255) + 1) / 255, rtol=0, atol=1e-15)  # float64 of values <= 1: a few ulps
     ids = np.array([31744, 31745, 31999, 32000, 32063, 31743, 0, 31872])
     bins, normalized = detokenize(ids, 32000, 256)
     assert bins.tolist() == [254, 254, 0, 0, 0, 254, 254, 127]
@@ -142,7 +142,7 @@ def test_openvla_padded_batch_equals_singles(tiny: OpenVLA) -> None:
                for k, v in proc.items()}
         single = _run(tiny, one)
         assert torch.equal(batch.generated_ids[i], single.generated_ids[0])
-        torch.testing.assert_close(batch.step_logits[i], single.step_logits[0], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(batch.step_logits[i], single.step_logits[0], rtol=1e-5, atol=1e-5)  # reordered sums (tests/bounds.py)
         assert batch.prefill_lengths[i] == single.prefill_lengths[0]
 
 
@@ -152,7 +152,7 @@ def test_openvla_predict_action_single_and_batch(tiny: OpenVLA) -> None:
     one = tiny.predict_action(frames[0], TASKS[0], unnorm_key="libero_spatial_no_noops")
     both = tiny.predict_action(frames, TASKS[:2], unnorm_key="libero_spatial_no_noops")
     assert one.shape == (7,) and both.shape == (2, 7) and one.dtype == np.float64
-    np.testing.assert_allclose(both[0], one, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(both[0], one, rtol=0, atol=1e-12)  # same ids -> the same float64 map
     with pytest.raises(ValueError, match="unnorm_key is required"):
         tiny.predict_action(frames[0], TASKS[0])
 

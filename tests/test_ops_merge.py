@@ -46,7 +46,7 @@ def test_merge_equals_the_loop_implementation() -> None:
         t = torch.randn(2, nt, d, generator=g) * 3
         fast = soft_bipartite_merge(s, t)
         for b in range(2):
-            torch.testing.assert_close(fast[b].double(), slow_merge(s[b], t[b]), rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(fast[b].double(), slow_merge(s[b], t[b]), rtol=1e-5, atol=1e-5)  # float32 vs float64 over d <= 32: sqrt(32) * 2**-24 * |3x| values
 
 
 def test_single_source_becomes_the_mean_of_all_visual_tokens() -> None:
@@ -54,7 +54,7 @@ def test_single_source_becomes_the_mean_of_all_visual_tokens() -> None:
     s = torch.randn(1, 1, 64, generator=g)
     t = torch.randn(1, 20, 64, generator=g)
     merged = soft_bipartite_merge(s, t)
-    torch.testing.assert_close(merged[0, 0], torch.cat([s[0], t[0]]).mean(dim=0), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(merged[0, 0], torch.cat([s[0], t[0]]).mean(dim=0), rtol=1e-6, atol=1e-6)  # 21 float32 terms: sqrt(21) * 2**-24 = 2.7e-7
 
 
 def test_no_targets_is_the_identity() -> None:
@@ -90,7 +90,7 @@ def test_merge_low_precision(dtype: torch.dtype) -> None:
     t = torch.randn(1, 9, 32, generator=g)
     out = soft_bipartite_merge(s.to(dtype), t.to(dtype))
     assert out.dtype == dtype
-    torch.testing.assert_close(out.float(), soft_bipartite_merge(s, t), rtol=3e-2, atol=3e-2)
+    torch.testing.assert_close(out.float(), soft_bipartite_merge(s, t), rtol=3e-2, atol=3e-2)  # half/bf16 inputs: 2**-8 relative per value, a few roundings
 
 
 def test_rank_by_guidance_is_max_cosine_over_valid_guides() -> None:
@@ -155,7 +155,7 @@ def test_bf16_states_with_a_shared_direction_pick_the_float64_sources() -> None:
     merged = soft_bipartite_merge(visual[:, ours], visual[:, rest])
     assert merged.dtype == torch.bfloat16
     expected = slow_merge_vectorised(visual[0, ours].double(), visual[0, rest].double())
-    torch.testing.assert_close(merged[0].double(), expected, rtol=1.6e-2, atol=1e-2)
+    torch.testing.assert_close(merged[0].double(), expected, rtol=1.6e-2, atol=1e-2)  # bf16: 2**-8 = 3.9e-3 per rounding, ~4 on the path
 
 
 def slow_merge_vectorised(sources: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:

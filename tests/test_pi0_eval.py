@@ -101,7 +101,7 @@ def test_pi0_options_change_the_conventions_and_the_run_key() -> None:
     a = default.query(x, "open the drawer").actions
     torch.manual_seed(0)
     b = plain.query(x, "open the drawer").actions
-    np.testing.assert_allclose(a[:, :6] - b[:, :6], np.broadcast_to(x.proprio[:6], (REPLAN_STEPS, 6)), atol=1e-9)
+    np.testing.assert_allclose(a[:, :6] - b[:, :6], np.broadcast_to(x.proprio[:6], (REPLAN_STEPS, 6)), atol=1e-9)  # float64 adds: ulps
     with pytest.raises(ValueError, match="unknown pi0 option"):
         build_pi0_policy(suite="libero_goal", random_model="pi0-tiny", pi0_options={"colour": 1})
 

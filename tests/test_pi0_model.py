@@ -80,6 +80,7 @@ def assert_batch_equals_singles(model: Pi0, x: dict[str, torch.Tensor]) -> None:
             for layer, (kb, ks) in enumerate(zip(batch.kv, one.kv)):
                 v = kb.valid[i]
                 assert torch.equal(v.sum(), ks.valid[0].sum()), f"sample {i} layer {layer}: kept count"
+                # batch vs single: reordered float32 sums through 18 layers (tests/bounds.py: 18 * sqrt(800) * 2**-24 = 3e-5)
                 torch.testing.assert_close(kb.key[i][:, v], ks.key[0][:, ks.valid[0]], rtol=1e-4, atol=1e-4)
                 torch.testing.assert_close(kb.value[i][:, v], ks.value[0][:, ks.valid[0]], rtol=1e-4, atol=1e-4)
         xt, t, dt = x["noise"].clone(), torch.tensor(1.0), torch.tensor(-0.1)
@@ -87,7 +88,7 @@ def assert_batch_equals_singles(model: Pi0, x: dict[str, torch.Tensor]) -> None:
             vb = model.denoise_step(batch, x["state"], xt, t.expand(b))
             for i, one in enumerate(singles):
                 vs = model.denoise_step(one, x["state"][i : i + 1], xt[i : i + 1], t.expand(1))
-                torch.testing.assert_close(vb[i : i + 1], vs, rtol=1e-4, atol=2e-4)
+                torch.testing.assert_close(vb[i : i + 1], vs, rtol=1e-4, atol=2e-4)  # the same, through the expert too
             xt, t = xt + dt * vb, t + dt
 
 
@@ -119,7 +120,7 @@ def test_dropping_masked_slots_equals_not_dropping(tiny: Pi0) -> None:
             xt = x["noise"] * (1 - 0.2 * k)
             torch.testing.assert_close(
                 tiny.denoise_step(dropped, x["state"], xt, t), tiny.denoise_step(full, x["state"], xt, t),
-                rtol=1e-4, atol=1e-4,
+                rtol=1e-4, atol=1e-4,  # masked vs dropped keys: reordered sums (tests/bounds.py)
             )
     # sample 0 (LIBERO: base + wrist, 8 + 2 text tokens) keeps 2 x 256 patches... of a tiny grid
     p = tiny.config.vision.num_patches

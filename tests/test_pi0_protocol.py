@@ -67,7 +67,7 @@ def test_predict_action_pipeline(pi05: bool, monkeypatch: pytest.MonkeyPatch) ->
         want_state = (raw_state - lo) / (hi - lo + 1e-6) * 2 - 1
     else:
         want_state = (raw_state - np.array(st["mean"])) / (np.array(st["std"]) + 1e-6)
-    np.testing.assert_allclose(seen["state"][0, :8].numpy(), want_state, rtol=1e-6)
+    np.testing.assert_allclose(seen["state"][0, :8].numpy(), want_state, rtol=1e-6)  # float32 of a float64 map: 6e-8 each
     assert not seen["state"][0, 8:].any() and seen["state"].shape == (1, 32)
     expected_tokens, _, _ = model.tokenizer.encode(["put the bowl on the plate"])
     assert torch.equal(seen["tokens"], expected_tokens) and seen["tokens"][0, 0] == 2
@@ -77,7 +77,7 @@ def test_predict_action_pipeline(pi05: bool, monkeypatch: pytest.MonkeyPatch) ->
     else:  # z-score, then extra_delta_transform adds the raw state to dims 0..5
         want = a * (2.0 + 1e-6) + 0.5
         want[:, :6] += raw_state[:6]
-    np.testing.assert_allclose(out, want, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(out, want, rtol=1e-6, atol=1e-9)  # float32 actions into a float64 map: 6e-8 relative each
     assert out.shape == (h, 7)
 
 

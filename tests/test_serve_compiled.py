@@ -20,6 +20,8 @@ from team_vla.serve.prepare import Preparer
 from team_vla.serve.server import ServeOptions, load_policy, server_info
 
 KEY = "libero_spatial_no_noops"
+#: served vs in-process float32 actions: another batch or compile reorders sums (tests/bounds.py gives
+#: under 1e-5 relative for the tiny model's depth), atol on O(1) actions
 TOL = dict(rtol=1e-5, atol=1e-5)
 #: a short ladder (two widths: each cold inductor compile of a layer run takes seconds here);
 #: the tiny model's TEAM sequences fit the first, its full prompt the second

@@ -27,6 +27,8 @@ from team_vla.serve.process import ServerProcess
 from team_vla.serve.wire import encode_array
 
 KEY = "libero_spatial_no_noops"
+#: served vs in-process float32 actions: another batch or compile reorders sums (tests/bounds.py gives
+#: under 1e-5 relative for the tiny model's depth), atol on O(1) actions
 TOL = dict(rtol=1e-5, atol=1e-5)
 
 

@@ -25,6 +25,8 @@ from team_vla.serve.rows import RowwiseCompressor, join_rows, split_rows
 from team_vla.serve.wire import RequestError, parse_request
 
 KEY = "libero_spatial_no_noops"
+#: served vs in-process float32 actions: another batch or compile reorders sums (tests/bounds.py gives
+#: under 1e-5 relative for the tiny model's depth), atol on O(1) actions
 TOL = dict(rtol=1e-5, atol=1e-5)
 
 

@@ -92,7 +92,7 @@ def test_merge_sources_are_the_top_m_and_carry_the_merged_mean_for_one_source() 
     vis = out.layout.visual[0]
     assert int(vis.sum()) == 1
     expected = state.hidden[0][state.layout.visual[0]].mean(dim=0)
-    torch.testing.assert_close(out.hidden[0][vis][0], expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out.hidden[0][vis][0], expected, rtol=1e-5, atol=1e-6)  # a 10-term float32 mean: sqrt(10) * 2**-24
 
 
 def test_prune_mode_keeps_source_values() -> None:
@@ -121,7 +121,7 @@ def test_batch_equals_single_samples() -> None:
         m = int(out_b.layout.valid[b].sum())
         assert m == out_s.hidden.shape[1]
         assert torch.equal(out_b.position_ids[b, :m], out_s.position_ids[0])
-        torch.testing.assert_close(out_b.hidden[b, :m], out_s.hidden[0], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(out_b.hidden[b, :m], out_s.hidden[0], rtol=1e-5, atol=1e-6)  # reordered float32 sums, tests/bounds.py
         assert not out_b.layout.valid[b, m:].any()
 
 

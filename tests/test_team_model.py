@@ -82,7 +82,7 @@ def test_batch_of_three_equals_three_single_calls_with_team(model: OpenVLAOFT) -
     compress(model, cfg)  # fresh generator; singles consume it in batch order
     singles = [model.forward_tokens(**single(inputs, b)) for b in range(3)]
     for b, out in enumerate(singles):
-        torch.testing.assert_close(batched.normalized_actions[b], out.normalized_actions[0], rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(batched.normalized_actions[b], out.normalized_actions[0], rtol=1e-4, atol=1e-5)  # batch vs single: reordered float32 sums (tests/bounds.py: well under 1e-5 rel. for these depths); rtol 10x for the smallest entries
         torch.testing.assert_close(batched.actions_hidden_states[b], out.actions_hidden_states[0], rtol=1e-4, atol=1e-5)
     compress(model, None)
     assert len(kept_batch) == 3

@@ -123,7 +123,8 @@ def test_the_same_input_twice_reuses_exactly_a_recomputes_keys_and_values(model)
         k, v = cache.used[layer]
         assert torch.equal(k[:, :, pos], ref[layer][0][:, :, pos]), layer
         assert torch.equal(v[:, :, pos], ref[layer][1][:, :, pos]), layer
-    # the output is the full model's up to float rounding (fewer query rows in the matmuls)
+    # the output is the full model's up to float rounding (fewer query rows in the matmuls: reordered
+    # float32 sums, tests/bounds.py: 8 layers + head at ~600 keys is 1.5e-5 rel.; rtol 1e-4 for small entries)
     torch.testing.assert_close(out.normalized_actions, full.normalized_actions, rtol=1e-4, atol=1e-5)
 
 
@@ -144,7 +145,7 @@ def test_a_changed_robot_state_makes_reused_keys_stale_beyond_layer_0(model) -> 
     pos = cache._reusable[: reused[layer]]
     k, _ = cache.used[layer]
     assert torch.equal(k[:, :, pos], ref1[layer][0][:, :, pos])  # the previous query's, bit for bit
-    assert not torch.allclose(k[:, :, pos], ref2[layer][0][:, :, pos], atol=1e-4)  # not what a recompute gives
+    assert not torch.allclose(k[:, :, pos], ref2[layer][0][:, :, pos], atol=1e-4)  # not what a recompute gives (a changed frame moves keys by O(1e-2), rounding by 1e-6)
 
 
 def test_reset_and_a_new_prompt_start_a_fresh_full_query(model) -> None:
@@ -209,7 +210,7 @@ def test_rowwise_gives_each_episode_of_a_batch_its_own_cache(model) -> None:
         model.compressor = alone
         for step, x in enumerate(steps):
             out = model.forward_tokens(**single(x, b)).normalized_actions
-            torch.testing.assert_close(batched[step][b : b + 1], out, rtol=1e-4, atol=1e-5)
+            torch.testing.assert_close(batched[step][b : b + 1], out, rtol=1e-4, atol=1e-5)  # batch vs single: reordered float32 sums (tests/bounds.py: well under 1e-5 rel. for these depths); rtol 10x for the smallest entries
         assert [r[0] for r in model.last_stats.kv_reused_per_layer] == [r[b] for r in reused_batch]
         assert max(r[b] for r in reused_batch) > 0
 

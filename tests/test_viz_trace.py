@@ -69,7 +69,7 @@ def test_tracer_merge_sources_and_weights():
     assert merge is not None and merge.layer == 0 and merge.mode == "merge"
     assert merge.sources.tolist() == [16 + 9]
     assert sorted(merge.targets.tolist()) == [i for i in range(32) if i != 25]
-    np.testing.assert_allclose(merge.weights.sum(axis=1), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(merge.weights.sum(axis=1), 1.0, rtol=1e-6)  # a 31-term float32 softmax row: sqrt(31) * 2**-24 = 3.3e-7
     assert merge.assignment.tolist() == [0] * 31
     assert merge.received.tolist() == pytest.approx([31.0])
     assert int(out.layout.count(Role.VISUAL)[0]) == 1
@@ -142,10 +142,10 @@ def test_merge_weights_are_the_merge_applied(query_small):
     src = torch.stack([old[i] for i in merge.sources.tolist()])
     tgt = torch.stack([old[i] for i in merge.targets.tolist()])
     w = torch.from_numpy(merge.weights)
-    np.testing.assert_allclose(w.numpy(), merge_weights(src[None], tgt[None])[0].numpy(), rtol=1e-6)
+    np.testing.assert_allclose(w.numpy(), merge_weights(src[None], tgt[None])[0].numpy(), rtol=1e-6)  # the same float32 function, another batch shape
     expected = (src + w.T @ tgt) / (1 + w.sum(dim=0))[:, None]
     got = torch.stack([new[i] for i in merge.sources.tolist()])
-    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5)  # float32 re-derivation of the merge: reordered sums
 
 
 def test_recorder_changes_nothing_and_records_fastv_cut(query_small):
