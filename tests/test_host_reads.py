@@ -36,7 +36,7 @@ READS = {
     "efficientvla": 2,
     "tome": 25,  # per merge layer: the kept counts, the packed visual width, its stats (see tome.py)
     "sparsevlm": 28,  # per pruning layer: counts, recycling clusters per sample (see sparsevlm.py)
-    "vla_cache": 7,  # static-patch detection on the host, the extended key set's padding (see vla_cache.py)
+    "vla_cache": 6,  # the reusable positions to the host, the extended key set's padding (see vla_cache.py)
     "specprune": 11,  # the static/dynamic stages' host-side selection (see specprune.py)
 }
 TEMPORAL = ("vla_cache", "specprune")

@@ -115,7 +115,7 @@ def test_every_registered_method_on_smolvla_is_deterministic_and_batch_equals_si
                 singles += tiny.last_stats.kept_patches
             if name not in BATCH_DEPENDENT:
                 assert singles == kept, name
-                torch.testing.assert_close(torch.cat(outs), a, rtol=1e-5, atol=1e-5, msg=name)
+                torch.testing.assert_close(torch.cat(outs), a, rtol=1e-5, atol=1e-5, msg=name)  # batch vs singles: reordered float32 sums (tests/bounds.py)
         assert bool(torch.isfinite(a).all()), name
         if name != "none":
             assert not torch.allclose(a, plain), f"{name} left the actions unchanged"

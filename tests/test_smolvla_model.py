@@ -32,7 +32,7 @@ def assert_batch_equals_singles(model: SmolVLA, x: dict[str, torch.Tensor]) -> N
     batch = model.sample_actions(**x)
     for i in range(batch.shape[0]):
         one = model.sample_actions(**{k: v[i : i + 1] for k, v in x.items()})
-        torch.testing.assert_close(batch[i : i + 1], one, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(batch[i : i + 1], one, rtol=1e-5, atol=1e-5)  # reordered float32 sums (tests/bounds.py)
 
 
 def test_smolvla_random_is_deterministic_and_batch_equals_singles(tiny: SmolVLA) -> None:

@@ -71,14 +71,14 @@ def static_patches(cosine: Tensor, threshold: float, cap: int) -> Tensor:
     """(V, P) bool: per view, the at most ``cap`` most similar patches with cosine >= ``threshold``
     (most similar first; equal scores keep the lower patch id)."""
     order = torch.argsort(cosine, dim=1, descending=True, stable=True)
-    rank = torch.empty_like(order).scatter_(1, order, torch.arange(order.shape[1]).expand_as(order))
+    rank = torch.empty_like(order).scatter_(1, order, torch.arange(order.shape[1], device=order.device).expand_as(order))
     return (cosine >= threshold) & (rank < cap)
 
 
 def top_per_view(scores: Tensor, k: int) -> Tensor:
     """(V, P) bool: the ``k`` highest scores of each view (stable: lower patch id first)."""
     order = torch.argsort(scores, dim=1, descending=True, stable=True)
-    rank = torch.empty_like(order).scatter_(1, order, torch.arange(order.shape[1]).expand_as(order))
+    rank = torch.empty_like(order).scatter_(1, order, torch.arange(order.shape[1], device=order.device).expand_as(order))
     return rank < k
 
 

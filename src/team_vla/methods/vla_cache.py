@@ -51,7 +51,7 @@ Choices (peers-temporal.md 1(c), (f)):
 * Batch: one episode per compressor; a batch > 1 is refused (serve's ``RowwiseCompressor``
   gives each row its own compressor).
 
-Host reads (tests/test_host_reads.py): 7 per query on the 8-layer test model. Static-patch detection and relevance ranking run on the host between queries, and the reduced sequence is checked against the cache. It is never padded to buckets, because the cache is indexed by the unpadded sequence.
+Host reads (tests/test_host_reads.py): 6 per query on the 8-layer test model. Static-patch detection and relevance ranking run on the input's device (issue 27: they mixed a device mask with a host relevance map, which raises on CUDA); the reusable positions come to the host once, and the reduced sequence is checked against the cache. It is never padded to buckets, because the cache is indexed by the unpadded sequence.
 
 Compiled forward (``team_vla.compile``, docs/compile.md): these reads keep it from being one fullgraph forward. Every layer scores its attention and writes the cache, so the whole backbone runs eagerly. Only the towers, the projector and the head are compiled.
 """
@@ -223,7 +223,9 @@ class VLACacheCompressor(FrameDiffCompressor):
                 cosine = patch_cosine(frames, reference.to(frames.dtype), layout.grid)  # type: ignore[union-attr]
                 static = static_patches(cosine, o.threshold, o.max_static)
                 relevant = top_per_view(self._relevance, o.relevant)  # type: ignore[arg-type]
-                self._reusable = reusable_positions(static, relevant, self._patch_pos.cpu())
+                # on the input's device (the relevance map stays there), then to the host once: the removal
+                # counts and each layer's slice are host work
+                self._reusable = reusable_positions(static, relevant, self._patch_pos).cpu()
                 ratios = layer_reuse_ratios(self._entropies, o.smoothing)
                 self._removal = removal_counts(ratios, o.reuse_layers, int(self._reusable.numel()))
             info.update(
@@ -295,7 +297,7 @@ class VLACacheCompressor(FrameDiffCompressor):
             slot_of[key_pos] = torch.arange(key_pos.numel(), device=probs.device)
             rows = _relevance_rows(state, o.relevance_rows)
             m = probs[0].to(torch.float32).mean(dim=0)[rows].mean(dim=0)  # (K,)
-            self._next_relevance = m[slot_of[self._patch_pos]].cpu()  # (V, P); every patch is a key
+            self._next_relevance = m[slot_of[self._patch_pos]]  # (V, P) on the input's device; every patch is a key
 
     def end(self, state: SequenceState) -> None:
         self._complete = True
