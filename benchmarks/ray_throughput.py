@@ -31,7 +31,9 @@ os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")  # others' jobs shar
 
 import team_vla  # noqa: E402
 from team_vla.bench.timing import environment, write_json  # noqa: E402
-from team_vla.eval.distributed import RayOptions, import_ray, run_eval_ray  # noqa: E402
+from team_vla.eval.distributed import run_eval_ray  # noqa: E402
+from team_vla.eval.ray_connection import import_ray  # noqa: E402
+from team_vla.eval.ray_pool import RayOptions  # noqa: E402
 from team_vla.eval.policy import build_policy  # noqa: E402
 from team_vla.eval.runner import EvalPlan, run_eval  # noqa: E402
 from team_vla.eval.store import ResultStore  # noqa: E402

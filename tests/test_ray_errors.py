@@ -15,8 +15,9 @@ from pathlib import Path
 import pytest
 
 from team_vla import cli
-from team_vla.eval import distributed
-from team_vla.eval.distributed import RayOptions, free_resources, import_ray, worker_count
+from team_vla.eval import ray_pool
+from team_vla.eval.ray_connection import import_ray
+from team_vla.eval.ray_pool import RayOptions, free_resources, worker_count
 
 ray = import_ray(loopback=True)  # as `--ray` imports it (a local cluster of a later test listens on 127.0.0.1)
 
@@ -131,7 +132,7 @@ def test_no_free_cpus_for_the_workers_is_an_error_not_a_silent_wait(
     monkeypatch.setattr(ray, "shutdown", lambda: calls.append("shutdown"))
     monkeypatch.setattr(ray, "cluster_resources", lambda: {"CPU": 2.0})
     monkeypatch.setattr(ray, "available_resources", lambda: {"CPU": 0.5})  # other jobs hold 1.5 CPU
-    monkeypatch.setattr(distributed, "FREE_WAIT_S", 0.3)  # they keep holding it past the grace period
+    monkeypatch.setattr(ray_pool, "FREE_WAIT_S", 0.3)  # they keep holding it past the grace period
     assert cli.main(_eval(tmp_path, "--ray", "auto", "--workers", "2")) == cli.EXIT_USAGE
     line = _one_line_error(capfd)
     assert "--workers 2: no Ray worker can start now: one asks for 1 CPU and 0 GPU, the cluster has 0.5 of 2 CPU" in line

@@ -33,7 +33,9 @@ import ray  # noqa: E402
 from ray import cloudpickle  # noqa: E402
 
 import team_vla  # noqa: E402
-from team_vla.eval.distributed import EpisodeAborted, RayOptions, WorkerOutcome, run_eval_ray  # noqa: E402
+from team_vla.eval.distributed import EpisodeAborted, run_eval_ray  # noqa: E402
+from team_vla.eval.ray_pool import RayOptions  # noqa: E402
+from team_vla.eval.ray_worker import WorkerOutcome  # noqa: E402
 from team_vla.eval.libero_env import TaskInfo  # noqa: E402
 from team_vla.eval.policy import PolicyInfo, QueryResult, build_policy  # noqa: E402
 from team_vla.eval.protocol import (  # noqa: E402

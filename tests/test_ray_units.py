@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 
 from team_vla import cli
-from team_vla.eval.distributed import RAY_INSTALL_HINT, RayOptions, _Pending, worker_count
+from team_vla.eval.distributed import _Pending
+from team_vla.eval.ray_connection import RAY_INSTALL_HINT
+from team_vla.eval.ray_pool import RayOptions, worker_count
 from team_vla.eval.report import open_results, summarize
 from team_vla.eval.store import EpisodeKey, MergedResults, ResultStore, RunSpec, StoreError
 
@@ -112,7 +114,7 @@ def test_pending_episodes_keep_an_actor_on_the_task_whose_env_it_holds() -> None
 def test_a_worker_lost_to_memory_or_its_node_counts_as_a_death_not_an_episode_error() -> None:
     import ray
 
-    from team_vla.eval.distributed import actor_died_errors
+    from team_vla.eval.ray_pool import actor_died_errors
 
     died = actor_died_errors(ray)
     for name in ("ActorDiedError", "ActorUnavailableError", "WorkerCrashedError", "OutOfMemoryError", "NodeDiedError"):

@@ -9,17 +9,9 @@ import sys
 from typing import Any, Callable
 
 from team_vla.cli.common import CliError
-from team_vla.eval.distributed import (
-    EpisodeAborted,
-    RayConnectError,
-    RayOptions,
-    RayUnavailable,
-    WorkerStartError,
-    connect,
-    import_ray,
-    run_eval_ray,
-    split_address,
-)
+from team_vla.eval.distributed import EpisodeAborted, run_eval_ray
+from team_vla.eval.ray_connection import RayConnectError, RayUnavailable, connect, import_ray, split_address
+from team_vla.eval.ray_pool import RayOptions, WorkerStartError
 
 
 def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
