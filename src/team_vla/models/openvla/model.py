@@ -228,7 +228,7 @@ class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
         bins, normalized = detokenize(action_ids.cpu().numpy(), cfg.token_vocab_size, cfg.n_action_bins)
         stats = self._compressor.stats
         stats.decode_kv_len_per_layer = gen.cache_lengths
-        stats.timings_ms.update(timing.timings_ms)
+        stats.take_timings(timing)  # CUDA events stay pending: no wait inside the forward
         self.last_stats = stats
         return OpenVLAOutput(
             generated_ids=gen.ids,

@@ -337,7 +337,7 @@ class OpenVLAOFT(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
         with Timer(timing, "head", dev):
             normalized = self.run_graph("head", self.action_head, actions_hidden)
         stats = self._compressor.stats
-        stats.timings_ms.update(timing.timings_ms)
+        stats.take_timings(timing)  # CUDA events stay pending: no wait inside the forward
         self.last_stats = stats
         return OFTOutput(
             normalized_actions=normalized,
