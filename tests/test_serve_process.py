@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from team_vla.eval.policy import OFTPolicy, build_policy
-from team_vla.models.openvla_oft.image import official_client_frame
+from team_vla.models.prismatic.image import official_client_frame
 from team_vla.serve import PolicyClient, ServerError
 from team_vla.serve.process import ServerProcess
 from team_vla.serve.wire import encode_array

@@ -336,7 +336,7 @@ def build_policy(
     from team_vla.compress.api import backbone_depth
     from team_vla.models.openvla import OpenVLA, OpenVLAConfig
     from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
-    from team_vla.models.openvla_oft.stats import suite_unnorm_key
+    from team_vla.models.prismatic.stats import suite_unnorm_key
 
     if family not in ("oft", "openvla"):
         raise ValueError(f"family must be 'oft' or 'openvla', got {family!r}")
