@@ -21,7 +21,7 @@ from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
 from team_vla.serve import wire
 from team_vla.serve.engine import Batcher, Engine
 from team_vla.serve.prepare import Prepared, Preparer
-from team_vla.serve.rows import RowwiseCompressor, join_rows, split_rows
+from team_vla.compress.wrappers.rows import RowwiseCompressor, join_rows, split_rows
 from team_vla.serve.wire import RequestError, parse_request
 
 KEY = "libero_spatial_no_noops"

@@ -180,7 +180,7 @@ def _value(v: Any) -> str:
 
 def cmd_viz(args: argparse.Namespace) -> int:
     from team_vla.compress.api import backbone_depth, make_compressor, make_options
-    from team_vla.compress.kept_trace import trace_kept
+    from team_vla.compress.wrappers.kept_trace import trace_kept
     from team_vla.compress.team_trace import trace_team
     from team_vla.eval.policy import fit_to_depth
     from team_vla.models.prismatic.stats import suite_unnorm_key
