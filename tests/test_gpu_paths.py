@@ -136,3 +136,23 @@ def test_openvla_bench_runs_the_whole_7b_on_a_gpu(monkeypatch, tmp_path, device:
                                  queries=None, frames=None, no_ladder_warmup=False, buckets=None, out=str(tmp_path))
     assert bench_command.cmd_bench(args) == 0
     assert seen["layers"] == layers and seen["dtype"] == dtype and seen["device"] == device
+
+
+def test_without_simplejpeg_the_model_runs_and_the_jpeg_round_trip_says_what_is_missing(monkeypatch) -> None:
+    """The GPU image has no simplejpeg: importing and running the model must not need it;
+    only the LIBERO JPEG round trip does (no exact decoder replaces it), and says so."""
+    import sys
+
+    import numpy as np
+
+    from team_vla.models.prismatic import image
+
+    from methods_helpers import batch_inputs, small_model
+
+    model = small_model(1)
+    inputs = batch_inputs(model, 1)  # the processor's LIBERO frames (their JPEG step) made here
+    monkeypatch.setitem(sys.modules, "simplejpeg", None)  # `import simplejpeg` raises ImportError
+    with pytest.raises(ImportError, match=r"simplejpeg.*team-vla\[jpeg\]"):
+        image.jpeg_roundtrip(np.zeros((8, 8, 3), np.uint8))
+    out = model.forward_tokens(**inputs)
+    assert out.normalized_actions.shape == (1, 8, 7)
