@@ -34,7 +34,7 @@ from team_vla.bench.timing import environment, write_json  # noqa: E402
 from team_vla.eval.distributed import run_eval_ray  # noqa: E402
 from team_vla.eval.ray_connection import import_ray  # noqa: E402
 from team_vla.eval.ray_pool import RayOptions  # noqa: E402
-from team_vla.eval.policy import build_policy  # noqa: E402
+from team_vla.families import PolicySpec, build_policy  # noqa: E402
 from team_vla.eval.runner import EvalPlan, run_eval  # noqa: E402
 from team_vla.eval.store import ResultStore  # noqa: E402
 
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         max_steps=args.max_steps,
     )
     episodes = len(plan.episodes())
-    make_policy = functools.partial(build_policy, suite=args.suite, random_model="tiny", method=args.method)
+    make_policy = functools.partial(build_policy, PolicySpec(suite=args.suite, random_model="tiny", method=args.method))
     settings = args.settings.split(",")
     ray = import_ray(loopback=True)
     t0 = time.perf_counter()

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from team_vla.bench.timing import environment, write_json
-from team_vla.models.prismatic.image import official_client_frame
+from team_vla.models.openvla_oft.image import official_client_frame
 from team_vla.serve import PolicyClient
 from team_vla.serve.process import ServerProcess
 
@@ -138,9 +138,9 @@ def run_setting(args: argparse.Namespace, setting: tuple[str, str, int, int], de
 
 def reference_policy(args: argparse.Namespace, method: str) -> Any:
     """The served policy, built in this process (after the servers stopped: one model in memory)."""
-    from team_vla.serve.server import ServeOptions, load_policy
+    from team_vla.families import PolicySpec, build_policy
 
-    return load_policy(ServeOptions(
+    return build_policy(PolicySpec(
         checkpoint=args.checkpoint, random_model=None if args.checkpoint else args.random_model, method=method,
         suite=args.suite, device=args.device, dtype=args.dtype,
     ))

@@ -80,8 +80,8 @@ def test_the_mode_joins_the_model_id_so_compiled_and_eager_episodes_never_share_
         monkeypatch: pytest.MonkeyPatch) -> None:
     """build_policy hands the model to compile_and_warm_up with the method attached; the mode
     is in the model id (the run key, the server's /info) and the warm-up report on the policy."""
-    from team_vla.eval import policy as policy_module
     from team_vla.eval.runner import EvalPlan, run_spec_for
+    from team_vla.families import PolicySpec, build as policy_module
     from team_vla.serve.engine import Engine
     from team_vla.serve.server import ServeOptions, server_info
 
@@ -93,11 +93,11 @@ def test_the_mode_joins_the_model_id_so_compiled_and_eager_episodes_never_share_
                                           "total_s": 2.0}
 
     monkeypatch.setattr(policy_module, "compile_and_warm_up", fake)
-    eager = policy_module.build_policy(suite="libero_spatial", random_model="tiny", method="uniform")
+    eager = policy_module.build_policy(PolicySpec(suite="libero_spatial", random_model="tiny", method="uniform"))
     model = eager.model
     say = print
-    compiled = policy_module.build_policy(suite="libero_spatial", random_model="tiny", method="uniform",
-                                          compile="max-autotune", progress=say, buckets=(64, 640))
+    compiled = policy_module.build_policy(PolicySpec(suite="libero_spatial", random_model="tiny", method="uniform",
+                                                     compile="max-autotune", buckets=(64, 640)), progress=say)
     assert [s[:2] for s in seen] == [("uniform", None), ("uniform", "max-autotune")] and seen[1][2:] == (say, (64, 640))
     assert eager.info.compile is None and eager.warmup is None and "[compile" not in eager.info.model_id
     assert compiled.info.compile == "max-autotune" and compiled.info.model_id == eager.info.model_id + "[compile=max-autotune]"
@@ -105,11 +105,10 @@ def test_the_mode_joins_the_model_id_so_compiled_and_eager_episodes_never_share_
     plan = EvalPlan("libero_spatial", (0,), 1)
     assert run_spec_for(plan, eager.info, {}).key != run_spec_for(plan, compiled.info, {}).key
 
-    opts = ServeOptions(random_model="tiny", method="uniform", compile="max-autotune")
-    info = server_info(compiled, Engine(compiled.model, compiled.unnorm_key), opts)
+    info = server_info(compiled, Engine(compiled.model, compiled.unnorm_key), ServeOptions())
     assert info["compile"] == "max-autotune" and info["model_id"].endswith("[compile=max-autotune]")
     assert info["compile_warmup"] == {"graphs": 3, "seconds": 1.5, "widths": [64], "buckets": [64], "total_s": 2.0}
-    plain = server_info(eager, Engine(model, eager.unnorm_key), ServeOptions(random_model="tiny", method="uniform"))
+    plain = server_info(eager, Engine(model, eager.unnorm_key), ServeOptions())
     assert plain["compile"] is None and plain["compile_warmup"] is None
 
 
@@ -118,12 +117,12 @@ def test_serve_and_eval_pass_the_mode_on(monkeypatch: pytest.MonkeyPatch) -> Non
     from team_vla.cli.serve_command import validate_serve_args
 
     parser = cli.build_parser()
-    opts = validate_serve_args(parser.parse_args(["serve", "--random-model", "tiny", "--compile", "reduce-overhead",
-                                                  "--buckets", "64,256,640"]))
-    assert opts.compile == "reduce-overhead" and opts.buckets == (64, 256, 640)
-    assert validate_serve_args(parser.parse_args(["serve", "--random-model", "tiny"])).compile is None
+    spec, _ = validate_serve_args(parser.parse_args(["serve", "--random-model", "tiny", "--compile", "reduce-overhead",
+                                                     "--buckets", "64,256,640"]))
+    assert spec.compile == "reduce-overhead" and spec.buckets == (64, 256, 640)
+    assert validate_serve_args(parser.parse_args(["serve", "--random-model", "tiny"]))[0].compile is None
     args = parser.parse_args(["eval", "--suite", "libero_spatial", "--random-model", "tiny", "--compile", "--buckets",
                               "128,640", "--ray"])
     cli.validate_eval_args(args)
     factory = policy_factory(args, "libero_spatial")  # what each Ray actor builds
-    assert factory.keywords["compile"] == "default" and factory.keywords["buckets"] == (128, 640)
+    assert factory.args[0].compile == "default" and factory.args[0].buckets == (128, 640)

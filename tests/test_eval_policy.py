@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import team_vla
-from team_vla.eval.policy import build_policy, checkpoint_fingerprint
+from team_vla.eval.policy import checkpoint_fingerprint
+from team_vla.families import PolicySpec, build_policy
 from team_vla.eval.protocol import PolicyInput
 
 
@@ -21,7 +22,7 @@ def _inputs(seed: int = 0) -> PolicyInput:
 
 
 def test_random_tiny_policy_with_team() -> None:
-    policy = build_policy(suite="libero_goal", random_model="tiny", method="team")
+    policy = build_policy(PolicySpec(suite="libero_goal", random_model="tiny", method="team"))
     info = policy.info
     assert info.model_id == "random:tiny:seed=0" and info.method == "team" and info.preset == "libero_goal"
     assert info.dtype == "float32" and info.device == "cpu"
@@ -42,7 +43,7 @@ def test_random_tiny_policy_with_team() -> None:
 
 
 def test_random_tiny_policy_without_compression() -> None:
-    policy = build_policy(suite="libero_10", random_model="tiny", method="none", dtype="float32")
+    policy = build_policy(PolicySpec(suite="libero_10", random_model="tiny", method="none", dtype="float32"))
     assert policy.info.config == {} and policy.info.preset is None
     assert policy.model.compressor.name == "none"
     q = policy.query(_inputs(1), "turn on the stove")
@@ -51,19 +52,19 @@ def test_random_tiny_policy_without_compression() -> None:
 
 def test_policy_arguments_are_checked() -> None:
     with pytest.raises(ValueError, match="--preset only applies to --method team"):
-        build_policy(suite="libero_10", random_model="tiny", method="none", preset="libero_10")
+        build_policy(PolicySpec(suite="libero_10", random_model="tiny", method="none", preset="libero_10"))
     with pytest.raises(ValueError, match="exactly one of checkpoint"):
-        build_policy(suite="libero_10", method="none")
+        build_policy(PolicySpec(suite="libero_10", method="none"))
     with pytest.raises(ValueError, match="unnorm_key 'bridge_orig'.*available keys"):
-        build_policy(suite="libero_10", random_model="tiny", method="none", unnorm_key="bridge_orig")
-    other = build_policy(suite="libero_10", random_model="tiny", method="none", unnorm_key="libero_goal_no_noops")
+        build_policy(PolicySpec(suite="libero_10", random_model="tiny", method="none", unnorm_key="bridge_orig"))
+    other = build_policy(PolicySpec(suite="libero_10", random_model="tiny", method="none", unnorm_key="libero_goal_no_noops"))
     assert other.unnorm_key == "libero_goal_no_noops"
     assert other.info.model_id == "random:tiny:seed=0[unnorm=libero_goal_no_noops]"  # another run key
 
 
 def test_a_checkpoint_without_tokenizer_fails_before_any_episode(tiny_checkpoint: Path) -> None:
     with pytest.raises(FileNotFoundError, match="tokenizer"):
-        build_policy(suite="libero_spatial", checkpoint=tiny_checkpoint, method="team")
+        build_policy(PolicySpec(suite="libero_spatial", checkpoint=tiny_checkpoint, method="team"))
 
 
 def test_checkpoint_fingerprint(tmp_path: Path) -> None:
@@ -82,7 +83,7 @@ def test_checkpoint_fingerprint(tmp_path: Path) -> None:
 
 
 def test_statistics_key_resolves_as_the_official_eval() -> None:
-    from team_vla.models.prismatic.stats import suite_unnorm_key, synthetic_libero_stats
+    from team_vla.models.openvla_oft.stats import suite_unnorm_key, synthetic_libero_stats
 
     stats = synthetic_libero_stats()
     assert suite_unnorm_key(stats, "libero_goal") == "libero_goal_no_noops"
@@ -103,6 +104,6 @@ def test_checkpoint_with_plain_suite_keys(tmp_path: Path, tiny_checkpoint: Path,
     stats = json.loads(stats_path.read_text())
     stats = {k.removesuffix("_no_noops"): v for k, v in stats.items()}
     stats_path.write_text(json.dumps(stats))
-    policy = build_policy(suite="libero_object", checkpoint=folder, method="none", dtype="float32")
+    policy = build_policy(PolicySpec(suite="libero_object", checkpoint=folder, method="none", dtype="float32"))
     assert policy.unnorm_key == "libero_object"
     assert "[unnorm=" not in policy.info.model_id

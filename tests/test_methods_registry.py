@@ -12,7 +12,8 @@ from team_vla import TeamConfig
 from team_vla.cli import CliError, parse_option_value, parse_options
 from team_vla.compress import Compressor, TeamCompressor
 from team_vla.compress.api import make_compressor, make_options
-from team_vla.eval.policy import build_policy, fit_to_depth
+from team_vla.eval.policy import fit_to_depth
+from team_vla.families import PolicySpec, build_policy
 from team_vla.methods import EfficientVLAOptions, FastVOptions, SparseVLMOptions, ToMeOptions
 
 NAMES = ["team", "none", "random", "uniform", "fastv", "sparsevlm", "efficientvla", "tome", "vla_cache", "specprune"]
@@ -134,14 +135,14 @@ def test_cli_option_values() -> None:
 
 
 def test_build_policy_records_the_full_options() -> None:
-    policy = build_policy(suite="libero_goal", random_model="tiny", method="fastv", options={"keep": 100})
+    policy = build_policy(PolicySpec(suite="libero_goal", random_model="tiny", method="fastv", options={"keep": 100}))
     info = policy.info
     assert info.method == "fastv" and info.preset is None
     assert info.config == dataclasses.asdict(FastVOptions(keep=100, score_layer=0))  # fitted to the 2-layer model
-    team = build_policy(suite="libero_goal", random_model="tiny", method="team", options={"tau": 2})
+    team = build_policy(PolicySpec(suite="libero_goal", random_model="tiny", method="team", options={"tau": 2}))
     assert team.info.preset == "libero_goal"
     assert team.info.config == dataclasses.asdict(TeamConfig.preset("libero_goal", tau=2, merge_layer=1))
     with pytest.raises(ValueError, match="--preset only applies to --method team"):
-        build_policy(suite="libero_goal", random_model="tiny", method="tome", preset="libero_goal")
+        build_policy(PolicySpec(suite="libero_goal", random_model="tiny", method="tome", preset="libero_goal"))
     with pytest.raises(ValueError, match="method must be one of"):
-        build_policy(suite="libero_goal", random_model="tiny", method="fastvv")
+        build_policy(PolicySpec(suite="libero_goal", random_model="tiny", method="fastvv"))

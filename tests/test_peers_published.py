@@ -11,7 +11,8 @@ import torch
 
 from team_vla.compress.base import SequenceState
 from team_vla.compress.layout import Role
-from team_vla.eval.policy import build_policy, fit_explicitly
+from team_vla.eval.policy import fit_explicitly
+from team_vla.families import PolicySpec, build_policy
 from team_vla.methods.efficientvla import EfficientVLAOptions
 from team_vla.methods.specprune import SpecPruneCompressor, SpecPruneOptions
 from team_vla.methods.sparsevlm import SparseVLMCompressor, SparseVLMOptions
@@ -24,14 +25,14 @@ from methods_helpers import hand_state, segments
 def test_efficientvla_out_of_range_skip_layers_is_an_error_naming_option_and_depth() -> None:
     # the tiny model has 2 layers: skip_layers=32 used to be dropped by the fit, running no skipping
     with pytest.raises(ValueError, match=r"skip_layers must be in \[0, 1\] for a backbone of 2 layers, got \[32\]"):
-        build_policy(suite="libero_goal", random_model="tiny", method="efficientvla", options={"skip_layers": (32,)})
+        build_policy(PolicySpec(suite="libero_goal", random_model="tiny", method="efficientvla", options={"skip_layers": (32,)}))
     with pytest.raises(ValueError, match=r"skip_layers must be in \[0, 3\] for a backbone of 4 layers"):
         EfficientVLAOptions(skip_layers=(1, 20)).fit_to_depth(4)
 
 
 def test_a_given_option_that_does_not_fit_is_an_error_a_default_is_moved_and_reported() -> None:
     with pytest.raises(ValueError, match=r"option score_layer=2 does not fit a backbone of 2 layers \(layers 0..1\)"):
-        build_policy(suite="libero_goal", random_model="tiny", method="efficientvla", options={"score_layer": 2})
+        build_policy(PolicySpec(suite="libero_goal", random_model="tiny", method="efficientvla", options={"score_layer": 2}))
     # the default score_layer 2 cannot cut on 3 layers (it needs a layer after it) -> round(2 * 3 / 32) = 0;
     # an in-range skip layer stays
     fitted, changes = fit_explicitly(EfficientVLAOptions(skip_layers=(1,)), 3, given={"skip_layers"})

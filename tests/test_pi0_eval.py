@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from team_vla.eval import protocol as P
-from team_vla.eval.pi0_policy import REPLAN_STEPS, Pi0Policy, build_pi0_policy, pi0_action_transform
+from team_vla.eval.pi0_policy import REPLAN_STEPS, Pi0Policy, pi0_action_transform
+from team_vla.families import PolicySpec, build_policy
 
 from store_rows import episode_rows
 from test_eval_libero_run import _cli, _env
@@ -28,7 +29,7 @@ def _inputs(seed: int = 0) -> P.PolicyInput:
 
 
 def test_policy_returns_five_actions_and_sends_them_unchanged() -> None:
-    policy = build_pi0_policy(suite="libero_goal", random_model="pi0-tiny", method="team")
+    policy = build_policy(PolicySpec(suite="libero_goal", random_model="pi0-tiny", method="team"))
     assert isinstance(policy, Pi0Policy) and policy.info.config["merge_layer"] == 9
     assert policy.info.config["merge_budget"] == 80  # libero_goal's M
     q = policy.query(_inputs(), "open the middle drawer of the cabinet")
@@ -46,13 +47,13 @@ def test_policy_returns_five_actions_and_sends_them_unchanged() -> None:
         (dict(random_model="pi0-huge"), "random model must be one of"),
         (dict(), "exactly one of checkpoint"),
         (dict(random_model="pi0-tiny", method="fastv!"), "method must be"),
-        (dict(random_model="pi0-tiny", dtype="float16"), "bfloat16 or float32"),
+        (dict(random_model="pi0-tiny", dtype="float16"), "dtype for pi0 must be one of bfloat16, float32"),
         (dict(random_model="pi0-tiny", method="none", preset="libero_goal"), "--preset only applies"),
     ],
 )
 def test_build_errors(kwargs: dict[str, Any], match: str) -> None:
     with pytest.raises(ValueError, match=match):
-        build_pi0_policy(suite="libero_goal", **kwargs)
+        build_policy(PolicySpec(suite="libero_goal", **kwargs))
 
 
 @pytest.mark.libero
@@ -61,7 +62,7 @@ def test_real_episode_chunks_of_five_and_raw_gripper() -> None:
     from team_vla.eval.libero_env import close_env, list_tasks, load_init_states, make_env
     from team_vla.eval.rollout import run_episode
 
-    policy = build_pi0_policy(suite="libero_spatial", random_model="pi0-tiny", method="none")
+    policy = build_policy(PolicySpec(suite="libero_spatial", random_model="pi0-tiny", method="none"))
     answers: list[np.ndarray] = []
     real_query = policy.query
 
@@ -87,9 +88,9 @@ def test_real_episode_chunks_of_five_and_raw_gripper() -> None:
 
 
 def test_pi0_options_change_the_conventions_and_the_run_key() -> None:
-    default = build_pi0_policy(suite="libero_goal", random_model="pi0-tiny", method="none")
-    plain = build_pi0_policy(suite="libero_goal", random_model="pi0-tiny", method="none",
-                             pi0_options={"delta_actions": False})
+    default = build_policy(PolicySpec(suite="libero_goal", random_model="pi0-tiny", method="none"))
+    plain = build_policy(PolicySpec(suite="libero_goal", random_model="pi0-tiny", method="none",
+                             conventions={"delta_actions": False}))
     assert default.info.model_id == "random:pi0-tiny:seed=0[pi0;openpi-libero]"
     assert plain.info.model_id == ("random:pi0-tiny:seed=0[pi0;openpi;delta_actions=False;state_in_prompt=False;"
                                    "prompt_state_dims=8]")
@@ -103,7 +104,7 @@ def test_pi0_options_change_the_conventions_and_the_run_key() -> None:
     b = plain.query(x, "open the drawer").actions
     np.testing.assert_allclose(a[:, :6] - b[:, :6], np.broadcast_to(x.proprio[:6], (REPLAN_STEPS, 6)), atol=1e-9)  # float64 adds: ulps
     with pytest.raises(ValueError, match="unknown pi0 option"):
-        build_pi0_policy(suite="libero_goal", random_model="pi0-tiny", pi0_options={"colour": 1})
+        build_policy(PolicySpec(suite="libero_goal", random_model="pi0-tiny", conventions={"colour": 1}))
 
 
 @pytest.mark.libero
@@ -153,4 +154,5 @@ def test_cli_rejects_bad_pi0_arguments(tmp_path: Path) -> None:
     for args, match, proc in procs:
         _, stderr = proc.communicate(timeout=120)
         assert proc.returncode != 0 and match in stderr, (args, stderr[-500:])
-    assert cli.build_parser().parse_args(["eval", "--suite", "libero_goal", "--random-model", "pi0-tiny"]).model == "oft"
+    args = cli.build_parser().parse_args(["eval", "--suite", "libero_goal", "--random-model", "pi0-tiny"])
+    assert args.model is None and cli.validate_eval_args(args) and args.spec.family == "pi0"  # the name picks it

@@ -14,7 +14,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from team_vla.flops.oft import team_method_flops, trace_flops
 from team_vla.flops.pi0 import pi0_analytic_flops, pi0_counted_flops, pi0_meta_model, pi0_trace_flops
 from team_vla.flops.projection import pi0_flops_percent, pi0_full_model, run_depth_of
-from team_vla.eval.pi0_policy import build_pi0_policy
+from team_vla.families import PolicySpec, build_policy
 from team_vla.eval.protocol import PolicyInput
 from team_vla.eval.report import format_report, summarize
 from team_vla.eval.store import ResultStore, RunSpec
@@ -91,7 +91,7 @@ def test_a_real_tiny_call_counts_what_its_trace_prices(pi05: bool, method: str |
 
 
 def test_a_pi0_runs_report_shows_its_flops_percent(tmp_path: Path) -> None:
-    policy = build_pi0_policy(suite="libero_goal", random_model="pi0-tiny", method="team")
+    policy = build_policy(PolicySpec(suite="libero_goal", random_model="pi0-tiny", method="team"))
     rng = np.random.default_rng(0)
     frame = lambda: rng.integers(0, 256, (256, 256, 3), dtype=np.uint8)  # noqa: E731
     q = policy.query(PolicyInput(frame(), frame(), rng.normal(size=8)), "open the middle drawer of the cabinet")

@@ -37,7 +37,8 @@ from team_vla.eval.distributed import EpisodeAborted, run_eval_ray  # noqa: E402
 from team_vla.eval.ray_pool import RayOptions  # noqa: E402
 from team_vla.eval.ray_worker import WorkerOutcome  # noqa: E402
 from team_vla.eval.libero_env import TaskInfo  # noqa: E402
-from team_vla.eval.policy import PolicyInfo, QueryResult, build_policy  # noqa: E402
+from team_vla.eval.policy import PolicyInfo, QueryResult  # noqa: E402
+from team_vla.families import PolicySpec, build_policy  # noqa: E402
 from team_vla.eval.protocol import (  # noqa: E402
     AGENT_VIEW_KEY,
     EEF_POS_KEY,
@@ -68,7 +69,7 @@ def _one_thread_policy() -> Any:
     import torch
 
     torch.set_num_threads(1)
-    return build_policy(suite="libero_spatial", random_model="tiny", method="team")
+    return build_policy(PolicySpec(suite="libero_spatial", random_model="tiny", method="team"))
 
 
 #: the local run's policy, built on each actor
@@ -475,7 +476,7 @@ def test_eval_ray_runs_the_original_openvla_as_a_local_run(cluster: str, tmp_pat
         outcome = run_eval_ray(plan, policy_factory(args, "libero_spatial"), store, version=team_vla.__version__,
                                options=RayOptions(workers=1), progress=False, env_factory=FakeEnv, tasks=[task])
     assert outcome.ran == 1
-    local = build_policy(family="openvla", suite="libero_spatial", random_model="openvla-tiny", method="fastv")
+    local = build_policy(PolicySpec(family="openvla", suite="libero_spatial", random_model="openvla-tiny", method="fastv"))
     with ResultStore(tmp_path / "local.sqlite") as store:
         run_eval(plan, local, store, version=team_vla.__version__, progress=False, env_factory=FakeEnv, tasks=[task])
     (ray_row,), (local_row,) = episode_rows(tmp_path / "ray.sqlite"), episode_rows(tmp_path / "local.sqlite")

@@ -12,7 +12,7 @@ import pytest
 
 from team_vla.flops.oft import oft_analytic_flops, token_counts
 from team_vla.flops.projection import flops_percent_7b, prompt_tokens, run_flops_percent, seven_b_model
-from team_vla.eval.policy import build_policy
+from team_vla.families import PolicySpec, build_policy
 from team_vla.eval.report import format_report, summarize
 from team_vla.eval.runner import EvalPlan, run_eval
 from team_vla.eval.store import ResultStore, RunSpec, mean_layer_lengths_json
@@ -114,7 +114,7 @@ def test_a_rollout_at_the_7b_depth_stores_what_each_layer_ran_and_the_report_pri
     tmp_path: Path, task  # noqa: F811
 ) -> None:
     """SparseVLM at its published layers (2, 6, 15) on a 32-layer tiny model: real queries."""
-    policy = build_policy(suite="libero_spatial", random_model="tiny", method="sparsevlm", random_layers=32)
+    policy = build_policy(PolicySpec(suite="libero_spatial", random_model="tiny", method="sparsevlm", layers=32))
     db = tmp_path / "r.sqlite"
     with ResultStore(db) as store:
         run_eval(EvalPlan(suite="libero_spatial", tasks=(0,), trials=1, max_steps=16), policy, store, version="test",

@@ -1,7 +1,7 @@
 """``team-vla serve --compile``: the server warms its graphs up before it listens, names the
 mode in ``/info``, and answers what an eager server answers (float32 tolerance).
 
-In the default run: the serving path in this process (``load_policy`` with ``compile``, the
+In the default run: the serving path in this process (``build_policy`` with ``compile``, the
 Engine and Batcher the app runs on, the same prepared requests to both). Slow: two real
 server processes, one compiled and one eager, asked the same requests over HTTP.
 """
@@ -17,7 +17,8 @@ import pytest
 
 from team_vla.serve.engine import Batcher, Engine, Sessions
 from team_vla.serve.prepare import Preparer
-from team_vla.serve.server import ServeOptions, load_policy, server_info
+from team_vla.families import PolicySpec, build_policy
+from team_vla.serve.server import ServeOptions, server_info
 
 KEY = "libero_spatial_no_noops"
 #: served vs in-process float32 actions: another batch or compile reorders sums (tests/bounds.py gives
@@ -56,14 +57,14 @@ def _answers(policy: Any, opts: ServeOptions, observations: list[dict[str, Any]]
 
 
 def check_compiled_server_answers_as_eager() -> None:
-    """Start-up as ``team-vla serve --compile default --buckets 256,768`` does it (load_policy:
+    """Start-up as ``team-vla serve --compile default --buckets 256,768`` does it (build_policy:
     build, compile, warm up, logging each graph and the time), then the same requests through
     the server's batcher to it and to an eager server's."""
     said: list[str] = []
-    compiled_opts = ServeOptions(random_model="tiny", method="team", compile="default", buckets=LADDER, max_batch=1)
-    compiled = load_policy(compiled_opts, said.append)
-    eager_opts = ServeOptions(random_model="tiny", method="team", max_batch=1)
-    eager = load_policy(eager_opts)
+    compiled_opts = eager_opts = ServeOptions(max_batch=1)
+    compiled = build_policy(PolicySpec(random_model="tiny", method="team", compile="default", buckets=LADDER),
+                            said.append)
+    eager = build_policy(PolicySpec(random_model="tiny", method="team"))
     assert compiled.model.compile_mode == "default" and eager.model.compile_mode is None
     assert compiled.model.buckets == LADDER and eager.model.buckets is None
     warm = compiled.warmup
@@ -137,9 +138,9 @@ def test_a_warm_up_over_a_ladder_of_more_than_eight_widths_compiles_every_width(
     """dynamo keeps at most ``recompile_limit`` (8 by default) entries per code object; the
     ladder's widths are more (~29 by default), and under ``fullgraph=True`` the 9th failed."""
     import team_vla
-    from team_vla.eval.policy import build_policy
+    from team_vla.families import PolicySpec, build_policy
 
-    model = build_policy(suite="libero_spatial", random_model="tiny", method="team").model
+    model = build_policy(PolicySpec(suite="libero_spatial", random_model="tiny", method="team")).model
     ladder = tuple(range(64, 64 * 11, 64))  # 10 widths
     team_vla.compile(model, "default", buckets=ladder, backend="eager")
     report = model.warmup()

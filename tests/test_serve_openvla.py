@@ -17,8 +17,9 @@ from PIL import Image
 
 from team_vla import cli
 from team_vla.cli.serve_command import validate_serve_args
-from team_vla.eval.policy import OpenVLAPolicy, build_policy
-from team_vla.models.prismatic.image import normalize_for_towers, processor_frame
+from team_vla.eval.policy import OpenVLAPolicy
+from team_vla.families import PolicySpec, build_policy
+from team_vla.models.openvla_oft.image import normalize_for_towers, processor_frame
 from team_vla.serve.engine import Engine, Sessions
 from team_vla.serve.openvla_wire import parse_openvla_request
 from team_vla.serve.prepare import Preparer
@@ -45,7 +46,7 @@ def _post(url: str, body: bytes) -> tuple[int, Any]:
 
 @pytest.fixture(scope="module")
 def policy() -> OpenVLAPolicy:
-    p = build_policy(family="openvla", suite="libero_spatial", random_model="openvla-tiny", method="fastv")
+    p = build_policy(PolicySpec(family="openvla", suite="libero_spatial", random_model="openvla-tiny", method="fastv"))
     assert isinstance(p, OpenVLAPolicy)
     return p
 
@@ -185,14 +186,14 @@ def test_wrong_openvla_payloads_name_their_field(payload: dict[str, Any], field:
 
 def test_serve_cli_checks_the_family_before_loading() -> None:
     parser = cli.build_parser()
-    with pytest.raises(cli.CliError, match="expected one of openvla-tiny with --model openvla"):
+    with pytest.raises(cli.CliError, match="--model openvla with --random-model 'tiny': expected openvla-tiny"):
         validate_serve_args(parser.parse_args(["serve", "--model", "openvla", "--random-model", "tiny"]))
-    opts = validate_serve_args(parser.parse_args(["serve", "--random-model", "openvla-tiny"]))
-    assert opts.family == "openvla"  # as team-vla eval: the random model names its family
+    spec, _ = validate_serve_args(parser.parse_args(["serve", "--random-model", "openvla-tiny"]))
+    assert spec.family == "openvla"  # as team-vla eval: the random model names its family
 
 
 @pytest.mark.parametrize("model, random_model, family", [("openvla", "openvla-tiny", "OpenVLA"),
-                                                         ("oft", "pi0-tiny", "Pi0")])
+                                                         ("pi0", "pi0-tiny", "Pi0")])
 def test_eval_ray_workers_build_the_named_familys_policy(tmp_path: Any, model: str, random_model: str,
                                                          family: str) -> None:
     """``eval --ray`` builds each actor's policy with :func:`policy_factory`: it used to build an
@@ -206,7 +207,7 @@ def test_eval_ray_workers_build_the_named_familys_policy(tmp_path: Any, model: s
     torch.manual_seed(0)
     built = policy_factory(args, "libero_spatial")()
     assert type(built.model).__name__ == family
-    local = build_policy(family="openvla", suite="libero_spatial", random_model="openvla-tiny", method="none") \
+    local = build_policy(PolicySpec(family="openvla", suite="libero_spatial", random_model="openvla-tiny", method="none")) \
         if family == "OpenVLA" else None
     if local is not None:
         assert built.info == local.info and "[openvla]" in built.info.model_id

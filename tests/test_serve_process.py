@@ -20,8 +20,9 @@ import json_numpy
 import numpy as np
 import pytest
 
-from team_vla.eval.policy import OFTPolicy, build_policy
-from team_vla.models.prismatic.image import official_client_frame
+from team_vla.eval.policy import OFTPolicy
+from team_vla.families import PolicySpec, build_policy
+from team_vla.models.openvla_oft.image import official_client_frame
 from team_vla.serve import PolicyClient, ServerError
 from team_vla.serve.process import ServerProcess
 from team_vla.serve.wire import encode_array
@@ -88,7 +89,7 @@ def _act(url: str, obs: dict[str, Any], **extra: Any) -> tuple[int, Any]:
 @pytest.fixture(scope="module")
 def reference() -> OFTPolicy:
     """The same policy as the served one, in this process."""
-    return build_policy(suite="libero_spatial", random_model="tiny", method="team")
+    return build_policy(PolicySpec(suite="libero_spatial", random_model="tiny", method="team"))
 
 
 def _direct(policy: OFTPolicy, obs: dict[str, Any]) -> np.ndarray:

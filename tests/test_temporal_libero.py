@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from team_vla.compress.api import make_options
-from team_vla.eval.policy import build_policy, fit_to_depth
+from team_vla.eval.policy import fit_to_depth
+from team_vla.families import PolicySpec, build_policy
 from team_vla.eval.protocol import AGENT_VIEW_KEY, EEF_POS_KEY, EEF_QUAT_KEY, GRIPPER_QPOS_KEY, WRIST_VIEW_KEY
 from team_vla.eval.rollout import run_episode
 
@@ -50,7 +51,7 @@ class StillEnv:
 @pytest.mark.usefixtures("one_torch_thread")
 @pytest.mark.parametrize("method", TEMPORAL)
 def test_the_rollout_resets_the_state_at_every_episode_start(method: str) -> None:
-    policy = build_policy(suite="libero_spatial", random_model="tiny", method=method)
+    policy = build_policy(PolicySpec(suite="libero_spatial", random_model="tiny", method=method))
     c = policy.model.compressor
     events: list[tuple[str, bool]] = []
     reset, begin = c.reset, c.begin

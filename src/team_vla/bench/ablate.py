@@ -202,16 +202,16 @@ def run_ablation(
     """Evaluate every row of ``study`` (an :class:`~team_vla.eval.runner.EvalPlan` each) into ``store``."""
     from team_vla.compress.api import backbone_depth
     from team_vla.eval.libero_env import make_env, simulator_versions
-    from team_vla.eval.policy import build_policy
     from team_vla.eval.runner import run_eval, run_spec_for
+    from team_vla.families import PolicySpec, build_policy
     from team_vla.flops.projection import flops_percent_7b
     from team_vla.eval.report import aggregate
 
     rows = study_rows(study, plan.suite)
     if random_model is not None and layers is None:
         layers = RANDOM_ABLATION_LAYERS
-    base = build_policy(suite=plan.suite, checkpoint=checkpoint, random_model=random_model, method="none",
-                        device=device, dtype=dtype, random_layers=layers if random_model is not None else None)
+    base = build_policy(PolicySpec(suite=plan.suite, checkpoint=checkpoint, random_model=random_model, method="none",
+                                   device=device, dtype=dtype, layers=layers if random_model is not None else None))
     depth = backbone_depth(base.model)
     sim = simulator_versions() if simulator is None else simulator
     policies = [_row_policy(base, row, depth) for row in rows]

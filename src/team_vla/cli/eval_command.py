@@ -9,6 +9,7 @@ from typing import Any
 from team_vla.cli.common import DEFAULT_DB, PROG, CliError, add_compile_argument, check_device, check_method_args
 from team_vla.cli.common import int_in, log, parse_buckets
 from team_vla.cli.common import parse_shard, parse_tasks
+from team_vla.cli.model_args import add_family_argument, policy_spec, random_model_help
 from team_vla.eval.protocol import DEFAULT_SEED, NUM_INIT_STATES, SUITES
 
 
@@ -23,21 +24,14 @@ def register(sub: Any) -> None:
     ev.add_argument("--suite", required=True, help=f"one of {', '.join(SUITES)}")
     model = ev.add_mutually_exclusive_group(required=True)
     model.add_argument("--checkpoint", metavar="DIR", help="folder of an OpenVLA-OFT LIBERO checkpoint (read-only)")
-    model.add_argument(
-        "--random-model", metavar="NAME", help="random weights, no files needed: 'tiny' (OFT), 'openvla-tiny' (original OpenVLA), 'pi0-tiny', "
-        "'pi05-tiny'"
-    )
+    model.add_argument("--random-model", metavar="NAME", help=random_model_help())
     model.add_argument(
         "--server", metavar="URL", action="append",
         help="query a policy served by 'team-vla serve' at URL (sim runs here); with --ray, repeat it to spread the "
         "workers over several servers of the same policy",
     )
     ev.add_argument("--token-file", default=None, help="with --server: file holding the server's bearer token")
-    ev.add_argument(
-        "--model", default="oft",
-        help="model family: 'oft' (default), 'openvla' (the original OpenVLA: agent view, one action per query), "
-        "'pi0' or 'pi05' (openpi protocol)",
-    )
+    add_family_argument(ev)
     ev.add_argument("--tokenizer", metavar="FILE", default=None, help="pi0: PaliGemma tokenizer.model if the folder has none")
     ev.add_argument(
         "--pi0-option", metavar="KEY=VALUE", action="append", default=None,
@@ -73,22 +67,6 @@ def register(sub: Any) -> None:
     ev.set_defaults(func=cmd_eval)
 
 
-def pi0_options(items: list[str] | None) -> dict[str, Any]:
-    """``--pi0-option key=value`` items -> the overrides ``Pi0.from_pretrained`` takes."""
-    from team_vla.models.pi0.conventions import parse_option
-
-    out: dict[str, Any] = {}
-    for item in items or []:
-        try:
-            key, value = parse_option(item)
-        except ValueError as e:
-            raise CliError(str(e)) from None
-        if key in out and out[key] != value:
-            raise CliError(f"--pi0-option {key} given twice with different values ({out[key]} and {value})")
-        out[key] = value
-    return out
-
-
 def normalise_servers(args: argparse.Namespace) -> None:
     """``--server`` (repeatable) -> ``args.servers`` (every URL) and ``args.server`` (the first,
     or None): one server for a local run, several only for Ray workers to share."""
@@ -118,39 +96,20 @@ def validate_eval_args(args: argparse.Namespace) -> Any:
         int_in("--max-steps", args.max_steps, 1, spec.max_steps)
     int_in("--seed", args.seed, 0, 2**31 - 1)
     args.options = check_method_args(args)
-    args.bucket_ladder = parse_buckets(args)
+    parse_buckets(args)  # --buckets needs --compile (the spec carries the ladder)
     if args.checkpoint is not None:
         folder = Path(args.checkpoint).expanduser()
         if not folder.exists():
             raise CliError(f"--checkpoint {folder}: folder not found")
         if not folder.is_dir():
             raise CliError(f"--checkpoint {folder}: not a folder (expected the checkpoint directory)")
-    from team_vla.eval.pi0_policy import PI0_MODELS, RANDOM_PI0_MODELS
-
-    from team_vla.eval.policy import RANDOM_MODELS, RANDOM_OPENVLA_MODELS
-
-    if args.model not in ("oft", "openvla") + PI0_MODELS:
-        raise CliError(f"--model {args.model!r}: expected oft, openvla, {', '.join(PI0_MODELS)}")
-    if args.random_model is not None:
-        randoms = RANDOM_MODELS + RANDOM_OPENVLA_MODELS + RANDOM_PI0_MODELS
-        if args.random_model not in randoms:
-            raise CliError(f"--random-model {args.random_model!r}: expected one of {', '.join(randoms)}")
-        if args.model == "openvla" and args.random_model not in RANDOM_OPENVLA_MODELS:
-            raise CliError(
-                f"--model openvla with --random-model {args.random_model!r}: expected {', '.join(RANDOM_OPENVLA_MODELS)}"
-            )
-    pi0_family = args.model in PI0_MODELS or (args.random_model or "").startswith("pi0")
-    if pi0_family and args.unnorm_key is not None:
-        raise CliError("--unnorm-key applies to OpenVLA-OFT; a pi0 folder carries one set of norm stats (assets/<id>/)")
     if args.tokenizer is not None and not Path(args.tokenizer).is_file():
         raise CliError(f"--tokenizer {args.tokenizer}: file not found (PaliGemma's SentencePiece tokenizer.model)")
-    args.pi0_options = pi0_options(args.pi0_option)
-    if args.pi0_options and not pi0_family:
-        raise CliError("--pi0-option applies to --model pi0 / pi05 (or --random-model pi0-tiny / pi05-tiny)")
-    if args.video_all and args.video_dir is None:
-        raise CliError("--video-all needs --video-dir")
     if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
         raise CliError(f"--dtype {args.dtype!r}: expected bfloat16, float32 or float16")
+    args.spec = None if args.server else policy_spec(args, args.suite, args.options)
+    if args.video_all and args.video_dir is None:
+        raise CliError("--video-all needs --video-dir")
     from team_vla.cli.eval_ray import check_ray_args
 
     check_ray_args(args)
@@ -189,7 +148,7 @@ def eval_here(args: argparse.Namespace, plan: Any) -> Any:
     import team_vla
     from team_vla.eval.interrupts import deferred_interrupts
     from team_vla.eval.libero_env import list_tasks
-    from team_vla.eval.policy import build_policy, prismatic_family
+    from team_vla.families import build_policy
     from team_vla.eval.runner import run_eval
     from team_vla.eval.store import ResultStore
 
@@ -206,41 +165,8 @@ def eval_here(args: argparse.Namespace, plan: Any) -> Any:
             from team_vla.cli.eval_server import remote_policy_from_args
 
             policy = remote_policy_from_args(args, plan.suite)
-        elif args.model in ("pi0", "pi05") or (args.random_model or "").startswith("pi0"):
-            from team_vla.eval.pi0_policy import build_pi0_policy
-
-            policy = build_pi0_policy(
-                suite=plan.suite,
-                model=None if args.model == "oft" else args.model,
-                checkpoint=args.checkpoint,
-                random_model=args.random_model,
-                method=args.method,
-                preset=args.preset,
-                options=args.options,
-                device=args.device,
-                dtype=args.dtype,
-                tokenizer=args.tokenizer,
-                pi0_options=args.pi0_options,
-                compile=getattr(args, "compile", None),
-                progress=log,
-                buckets=getattr(args, "bucket_ladder", None),
-            )
         else:
-            policy = build_policy(
-                family=prismatic_family(args.model, args.random_model),
-                suite=plan.suite,
-                checkpoint=args.checkpoint,
-                random_model=args.random_model,
-                method=args.method,
-                preset=args.preset,
-                options=args.options,
-                device=args.device,
-                dtype=args.dtype,
-                unnorm_key=args.unnorm_key,
-                compile=getattr(args, "compile", None),
-                progress=log,
-                buckets=getattr(args, "bucket_ladder", None),
-            )
+            policy = build_policy(args.spec, progress=log)
         with deferred_interrupts():  # Ctrl-C / SIGTERM stop at the next safe point
             return run_eval(
                 plan,

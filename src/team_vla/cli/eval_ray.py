@@ -74,24 +74,9 @@ def policy_factory(args: argparse.Namespace, suite: str) -> Callable[[], Any] | 
         token = read_token(args.token_file) if args.token_file is not None else None
         return [functools.partial(remote_policy, url, suite=suite, unnorm_key=args.unnorm_key, token=token)
                 for url in server_urls(args)]
-    if args.model in ("pi0", "pi05") or (args.random_model or "").startswith("pi0"):
-        from team_vla.eval.pi0_policy import build_pi0_policy
+    from team_vla.families import build_policy
 
-        return functools.partial(
-            build_pi0_policy, suite=suite, model=None if args.model == "oft" else args.model,
-            checkpoint=args.checkpoint, random_model=args.random_model, method=args.method, preset=args.preset,
-            options=args.options, device=args.device, dtype=args.dtype, tokenizer=args.tokenizer,
-            pi0_options=getattr(args, "pi0_options", None), compile=getattr(args, "compile", None),
-            buckets=getattr(args, "bucket_ladder", None),
-        )
-    from team_vla.eval.policy import build_policy, prismatic_family
-
-    return functools.partial(
-        build_policy, family=prismatic_family(args.model, args.random_model), suite=suite,
-        checkpoint=args.checkpoint, random_model=args.random_model, method=args.method,
-        preset=args.preset, options=args.options, device=args.device, dtype=args.dtype, unnorm_key=args.unnorm_key,
-        compile=getattr(args, "compile", None), buckets=getattr(args, "bucket_ladder", None),
-    )
+    return functools.partial(build_policy, args.spec.replace(suite=suite))  # the spec validate_eval_args parsed
 
 
 def server_urls(args: argparse.Namespace) -> list[str]:

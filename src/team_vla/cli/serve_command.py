@@ -27,12 +27,10 @@ def register(sub: Any) -> None:
     model.add_argument("--checkpoint", metavar="DIR",
                        help="folder of an OpenVLA-OFT LIBERO checkpoint, or of an original OpenVLA one with "
                        "--model openvla (read-only)")
-    model.add_argument("--random-model", metavar="NAME",
-                       help="random weights, no files needed: 'tiny' (OFT), 'openvla-tiny' (original OpenVLA)")
-    p.add_argument("--model", default="oft", choices=("oft", "openvla"),
-                   help="model family: 'oft' (default: OpenVLA-OFT's deploy.py payload, an action chunk), 'openvla' "
-                   "(the original OpenVLA: the payload of its official deploy.py, {image, instruction, unnorm_key}, "
-                   "answered with one action; docs/serve.md)")
+    from team_vla.cli.model_args import add_family_argument, random_model_help
+
+    model.add_argument("--random-model", metavar="NAME", help=random_model_help())
+    add_family_argument(p)
     p.add_argument("--method", default="team",
                    help="compression method: 'team' (default), 'none', or any of team_vla.methods.available()")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
@@ -93,20 +91,15 @@ def register(sub: Any) -> None:
 
 
 def validate_serve_args(args: argparse.Namespace) -> Any:
-    """Check everything cheap before a model is loaded; returns the ServeOptions."""
-    from team_vla.cli.common import CliError, check_device, check_method_args, parse_buckets
-    from team_vla.eval.policy import RANDOM_MODELS, RANDOM_OPENVLA_MODELS, prismatic_family
+    """Check everything cheap before a model is loaded; returns (the PolicySpec, the ServeOptions)."""
+    from team_vla.cli.common import CliError, check_device, check_method_args
+    from team_vla.cli.model_args import policy_spec
     from team_vla.eval.protocol import SUITES
     from team_vla.serve.server import ServeOptions, read_token
 
     if args.suite not in SUITES:
         raise CliError(f"--suite {args.suite!r}: unknown suite; expected one of {', '.join(SUITES)}")
     options = check_method_args(args)
-    family = prismatic_family(args.model, args.random_model)
-    randoms = RANDOM_OPENVLA_MODELS if family == "openvla" else RANDOM_MODELS
-    if args.random_model is not None and args.random_model not in randoms:
-        raise CliError(f"--random-model {args.random_model!r}: expected one of {', '.join(randoms)} with "
-                       f"--model {family}")
     if args.checkpoint is not None:
         from pathlib import Path
 
@@ -115,6 +108,8 @@ def validate_serve_args(args: argparse.Namespace) -> Any:
             raise CliError(f"--checkpoint {folder}: folder not found")
     if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
         raise CliError(f"--dtype {args.dtype!r}: expected bfloat16, float32 or float16")
+    spec = policy_spec(args, args.suite, options)
+    check_served(spec.entry)
     if not 0 <= args.port <= 65535:
         raise CliError(f"--port {args.port}: expected 0..65535")
     if not 1 <= args.max_batch <= MAX_BATCH:
@@ -145,16 +140,23 @@ def validate_serve_args(args: argparse.Namespace) -> Any:
             raise CliError(f"{name} {value:g}: expected {low:g}..{high:g}")
     check_device(args.device)
     token = read_token(args.token_file, warn=_warn) if args.token_file is not None else None
-    return ServeOptions(
-        checkpoint=args.checkpoint, random_model=args.random_model, family=family, method=args.method, preset=args.preset,
-        options=options, suite=args.suite, device=args.device, dtype=args.dtype, unnorm_key=args.unnorm_key, host=args.host,
-        port=args.port, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, token=token,
+    return spec, ServeOptions(
+        host=args.host, port=args.port, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, token=token,
         max_body=int(args.max_body_mb * 2**20), image_mode=args.image_mode, max_prompt_tokens=args.max_prompt_tokens,
         max_queue=args.max_queue, request_timeout_s=args.request_timeout_s, max_episodes=args.max_episodes,
         state_bytes=int(args.state_mb * 2**20), state_ttl_s=args.state_ttl_s, workers=args.workers,
         header_timeout_s=args.header_timeout_s, body_timeout_s=args.body_timeout_s, drain_s=args.drain_s,
-        compile=getattr(args, "compile", None), buckets=parse_buckets(args),
     )
+
+
+def check_served(entry: Any) -> None:
+    """A family whose wire payload this server does not speak yet is refused by name."""
+    from team_vla.cli.common import CliError
+    from team_vla.serve.payloads import PAYLOADS
+
+    if entry.wire not in PAYLOADS:
+        raise CliError(f"--model {entry.name}: team-vla serve has no '{entry.wire}' payload yet "
+                       f"(it serves {', '.join(PAYLOADS)})")
 
 
 def _warn(message: str) -> None:
@@ -167,10 +169,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from team_vla.cli.common import CliError
     from team_vla.serve.server import serve
 
-    opts = validate_serve_args(args)
+    spec, opts = validate_serve_args(args)
     try:
         import fastapi  # noqa: F401
         import uvicorn  # noqa: F401
     except ImportError as e:
         raise CliError(f"team-vla serve needs FastAPI and uvicorn ({e}): pip install 'team-vla[serve]'") from e
-    return serve(opts)
+    return serve(spec, opts)

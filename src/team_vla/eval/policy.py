@@ -2,8 +2,9 @@
 
 A rollout only needs ``reset()`` at an episode start and ``query(inputs, instruction)``
 returning an action chunk with its wall time and kept-token counts, so any model (or a
-test double) that offers that can be evaluated. :func:`build_policy` makes the real one
-from a checkpoint folder or a random-weight preset, with a compression method attached.
+test double) that offers that can be evaluated. ``team_vla.families.build_policy(spec)``
+makes the real one of any family (its entry names the adapter here or in
+:mod:`team_vla.eval.pi0_policy`), with a compression method attached.
 """
 
 from __future__ import annotations
@@ -15,11 +16,10 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Protocol, Sequence
+from typing import Any, Iterable, Mapping, Protocol
 
 import numpy as np
 
-from team_vla.eval.compiled import compile_and_warm_up, compile_tag
 from team_vla.eval.protocol import PolicyInput, check_chunk
 
 log = logging.getLogger(__name__)
@@ -30,15 +30,6 @@ LayerLengths = tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]]
 
 #: the backbone depth the paper's presets were tuned for (Llama-2-7B)
 PRESET_DEPTH = 32
-RANDOM_MODELS = ("tiny",)
-#: ``--random-model`` names of the original OpenVLA (random weights, nothing to download)
-RANDOM_OPENVLA_MODELS = ("openvla-tiny",)
-
-
-def prismatic_family(model: str | None, random_model: str | None) -> str:
-    """The :func:`build_policy` family a command line names: ``"openvla"`` for ``--model
-    openvla`` or an original OpenVLA random model, else ``"oft"`` (eval, its Ray workers, serve)."""
-    return "openvla" if model == "openvla" or random_model in RANDOM_OPENVLA_MODELS else "oft"
 
 
 @dataclass(frozen=True)
@@ -239,7 +230,7 @@ def fit_explicitly(config: Any, depth: int, given: Iterable[str] = ()) -> tuple[
     ``ValueError`` naming the option and the depth (``--option skip_layers=32`` on a
     2-layer model used to run silently without layer skipping). Published defaults that do
     not fit a shallow test model move to the same relative depth; the changes are returned
-    (and logged by :func:`build_policy`) so a run never differs from what was asked unseen.
+    (and logged by ``team_vla.families.build_policy``) so a run never differs from what was asked unseen.
     """
     fitted = fit_to_depth(config, depth)
     changes = fit_changes(config, fitted)
@@ -253,33 +244,8 @@ def fit_explicitly(config: Any, depth: int, given: Iterable[str] = ()) -> tuple[
     return fitted, changes
 
 
-def _torch_dtype(name: str) -> Any:
-    import torch
-
-    table = {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}
-    if name not in table:
-        raise ValueError(f"dtype must be one of {', '.join(table)}, got {name!r}")
-    return table[name]
-
-
-def model_source(checkpoint: str | Path | None, random_model: str | None, random_models: tuple[str, ...]) -> Path | None:
-    """The checked model source of a policy builder (both families): the checkpoint folder,
-    or None for a random model; exactly one of them, the folder existing, the name known."""
-    if (checkpoint is None) == (random_model is None):
-        names = ", ".join(repr(n) for n in random_models)
-        raise ValueError(f"give exactly one of checkpoint (a folder) and random_model ({names})")
-    if checkpoint is not None:
-        folder = Path(checkpoint).expanduser()
-        if not folder.is_dir():
-            raise FileNotFoundError(f"checkpoint folder not found: {folder}")
-        return folder
-    if random_model not in random_models:
-        raise ValueError(f"random model must be one of {', '.join(random_models)}, got {random_model!r}")
-    return None
-
-
-def method_options(suite: str, method: str, preset: str | None, options: dict[str, Any] | None) -> Any:
-    """A registered method's checked options for a suite (both model families' policies).
+def method_options(suite: str, method: str, preset: str | None, options: Mapping[str, Any] | None) -> Any:
+    """A registered method's checked options for a suite (every family's policy).
 
     TEAM's ``preset`` defaults to the suite's own; the suite, method and options are
     checked before any model loads (each a ValueError naming what is allowed).
@@ -293,100 +259,3 @@ def method_options(suite: str, method: str, preset: str | None, options: dict[st
     if preset is not None and method != "team":
         raise ValueError("--preset only applies to --method team")
     return make_options(method, **dict(options or {}), **({"preset": preset or suite} if method == "team" else {}))
-
-
-def build_policy(
-    *,
-    suite: str,
-    checkpoint: str | Path | None = None,
-    random_model: str | None = None,
-    method: str = "team",
-    preset: str | None = None,
-    options: dict[str, Any] | None = None,
-    device: str = "cpu",
-    dtype: str | None = None,
-    model_seed: int = 0,
-    unnorm_key: str | None = None,
-    random_layers: int | None = None,
-    family: str = "oft",
-    compile: str | None = None,
-    progress: Callable[[str], None] | None = None,
-    buckets: Sequence[int] | None = None,
-) -> OFTPolicy:
-    """Load (or build) the model, attach the method, and wrap it as a policy.
-
-    Exactly one of ``checkpoint`` (a folder of the official release) and ``random_model``
-    (``"tiny"``: random weights, nothing to download) must be given. ``dtype`` defaults to
-    bfloat16 for checkpoints (as the official eval) and float32 for random models.
-    ``unnorm_key`` picks the checkpoint's action statistics (default: the suite's name if
-    the checkpoint has it, else ``<suite>_no_noops``, as the official eval resolves it); a
-    key the checkpoint lacks fails here, before any episode runs. ``method`` is any
-    registered name (``team_vla.methods.available()``) and ``options`` its options; TEAM's
-    ``preset`` defaults to the suite's own. ``random_layers`` gives a random model another
-    backbone depth (``team-vla ablate``: tiny width at the 7B's 32 layers); it is part of the
-    model id, so such runs never mix with the plain preset's. ``family="openvla"``: the
-    original OpenVLA (``random_model="openvla-tiny"``), its model id tagged ``[openvla]`` and
-    TEAM's preset from ``OpenVLA.team_preset`` (M scaled to one view, read-out guides).
-    ``compile`` (a ``--compile`` mode; None: eager) compiles the model with the method
-    attached (its layer graphs at the widths ``buckets``, None: the model's default ladder)
-    and warms its graphs up before returning, saying each step through ``progress``
-    (default: this module's logger); the mode joins the model id.
-    """
-    import team_vla
-    from team_vla.compress.api import backbone_depth
-    from team_vla.models.openvla import OpenVLA, OpenVLAConfig
-    from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
-    from team_vla.models.prismatic.stats import suite_unnorm_key
-
-    if family not in ("oft", "openvla"):
-        raise ValueError(f"family must be 'oft' or 'openvla', got {family!r}")
-    openvla = family == "openvla"
-    model_cls: Any = OpenVLA if openvla else OpenVLAOFT
-    folder = model_source(checkpoint, random_model, RANDOM_OPENVLA_MODELS if openvla else RANDOM_MODELS)
-    opts = method_options(suite, method, preset, options)
-    if folder is not None:
-        dtype = dtype or "bfloat16"
-        model = model_cls.from_pretrained(folder, dtype=_torch_dtype(dtype), device=device)
-        model_id = checkpoint_fingerprint(folder)
-    else:
-        dtype = dtype or "float32"
-        cfg = OpenVLAConfig.tiny() if openvla else OFTConfig.tiny()
-        if random_layers is not None:
-            if isinstance(random_layers, bool) or not isinstance(random_layers, int) or random_layers < 1:
-                raise ValueError(f"random_layers must be an integer >= 1, got {random_layers!r}")
-            cfg = cfg.with_(text=dataclasses.replace(cfg.text, num_hidden_layers=random_layers))
-        model = model_cls.random(cfg, seed=model_seed, dtype=_torch_dtype(dtype), device=device)
-        model_id = f"random:{random_model}:seed={model_seed}"
-        if random_layers is not None:
-            model_id += f":layers={random_layers}"
-    if openvla:
-        model_id += "[openvla]"
-        if method == "team":  # the family's own transfer of the paper's preset
-            opts = model.team_preset(preset or suite, **dict(options or {}))
-    if opts is None:
-        team_vla.compress(model, None)
-        config_dict: dict[str, Any] = {}
-    else:
-        if method == "team":
-            preset = preset or suite
-        depth = backbone_depth(model)
-        opts, changes = fit_explicitly(opts, depth, given=dict(options or {}))
-        if changes:
-            log.warning("method %s fitted to a %d-layer backbone: %s", method, depth,
-                        ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changes.items()))
-        team_vla.compress(model, opts)
-        config_dict = dataclasses.asdict(opts)
-    if isinstance(getattr(type(model), "processor", None), property):
-        model.processor  # noqa: B018 - FileNotFoundError now (e.g. no tokenizer), not at the first query
-    default_key = suite_unnorm_key(model.norm_stats, suite)  # as the official eval resolves it
-    key = unnorm_key or default_key
-    if hasattr(model, "resolve_unnorm_key"):
-        model.resolve_unnorm_key(key)  # ValueError naming the available keys
-    if key != default_key:
-        model_id += f"[unnorm={key}]"  # other statistics, other actions: another run
-    warm = compile_and_warm_up(model, compile, progress or log.info, buckets)
-    info = PolicyInfo(model_id + compile_tag(compile), method, preset, config_dict, str(device), dtype, compile)
-    policy = (OpenVLAPolicy if openvla else OFTPolicy)(model, key, info)
-    policy.warmup = warm
-    return policy
-

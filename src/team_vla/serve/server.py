@@ -20,7 +20,7 @@ import signal
 import socket
 import stat
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,18 +45,9 @@ log = logging.getLogger("team_vla.serve")
 
 @dataclass(frozen=True)
 class ServeOptions:
-    """What ``team-vla serve`` was asked to run (validated by the CLI)."""
+    """How ``team-vla serve`` serves (validated by the CLI): address, batching and limits. The
+    model it serves is a :class:`~team_vla.families.PolicySpec` beside it."""
 
-    checkpoint: str | None = None
-    random_model: str | None = None
-    family: str = "oft"  # "openvla": the original OpenVLA, its own payload (team_vla.serve.openvla_wire)
-    method: str = "team"
-    preset: str | None = None
-    options: dict[str, Any] = field(default_factory=dict)  # the method's options (registry names)
-    suite: str = "libero_spatial"
-    device: str = "cpu"
-    dtype: str | None = None
-    unnorm_key: str | None = None
     host: str = "127.0.0.1"
     port: int = 8777
     max_batch: int = 8
@@ -74,38 +65,14 @@ class ServeOptions:
     header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S
     body_timeout_s: float = DEFAULT_BODY_TIMEOUT_S
     drain_s: float = DEFAULT_DRAIN_S
-    compile: str | None = None  # a ``--compile`` mode (None: eager); warmed up before listening
-    buckets: tuple[int, ...] | None = None  # the compiled graphs' widths (``--buckets``; None: the default ladder)
 
 
-def load_policy(opts: ServeOptions, say: Any = None) -> Any:
-    """The model with its method attached (compiled and warmed up with ``--compile``, each
-    step told to ``say``): the one place that maps method options to a model."""
-    from team_vla.eval.policy import build_policy
-
-    return build_policy(
-        family=opts.family,
-        suite=opts.suite,
-        checkpoint=opts.checkpoint,
-        random_model=opts.random_model,
-        method=opts.method,
-        preset=opts.preset,
-        options=opts.options,
-        device=opts.device,
-        dtype=opts.dtype,
-        compile=opts.compile,
-        progress=say,
-        buckets=opts.buckets,
-    )
-
-
-def server_info(policy: Any, engine: Any, opts: ServeOptions) -> dict[str, Any]:
-    """What ``GET /info`` reports (and what a remote eval stores as the policy's identity)."""
+def server_info(policy: Any, engine: Any, opts: ServeOptions, family: str = "oft") -> dict[str, Any]:
+    """What ``GET /info`` reports (and what a remote eval stores as the policy's identity);
+    ``family``: the served spec's family."""
     import team_vla
-    from team_vla.serve.prepare import model_family
 
     cfg = policy.model.config
-    family = model_family(policy.model)
     return {
         "name": "team-vla",
         "family": family,
@@ -247,22 +214,24 @@ def _server_class() -> type:
     return Server
 
 
-def serve(opts: ServeOptions, log: Any = None) -> int:
-    """Load the model, then serve until SIGTERM/SIGINT; returns the exit status."""
+def serve(spec: Any, opts: ServeOptions, log: Any = None) -> int:
+    """Load the policy ``spec`` describes (compiled and warmed up with ``spec.compile``, each
+    step told to ``log``), then serve it until SIGTERM/SIGINT; returns the exit status."""
     import uvicorn
 
+    from team_vla.families import build_policy
     from team_vla.serve.app import create_app
     from team_vla.serve.engine import Batcher, Engine, Sessions
     from team_vla.serve.prepare import Preparer
 
     say = log or (lambda m: print(m, file=sys.stderr, flush=True))
-    policy = load_policy(opts, say)
+    policy = build_policy(spec, say)
     sessions = Sessions(policy.model.compressor, opts.max_episodes, opts.state_bytes, opts.state_ttl_s)
-    engine = Engine(policy.model, opts.unnorm_key or policy.unnorm_key, sessions)
+    engine = Engine(policy.model, policy.unnorm_key, sessions)
     preparer = Preparer(policy.model, opts.image_mode, opts.max_prompt_tokens)
     batcher = Batcher(engine, max_batch=opts.max_batch, max_wait_s=opts.max_wait_ms / 1e3, max_queue=opts.max_queue,
                       timeout_s=opts.request_timeout_s)
-    info = {**server_info(policy, engine, opts), **preparer.describe()}
+    info = {**server_info(policy, engine, opts, str(spec.family)), **preparer.describe()}
     app = create_app(batcher, info, preparer, token=opts.token, max_body=opts.max_body,
                      body_timeout_s=opts.body_timeout_s, workers=opts.workers, drain_s=opts.drain_s)
     sock = bind(opts.host, opts.port)
@@ -274,7 +243,7 @@ def serve(opts: ServeOptions, log: Any = None) -> int:
         f"team-vla serve: {policy.info.model_id}, method {policy.info.method}, {policy.info.dtype} on "
         f"{policy.info.device}, max batch {opts.max_batch}, max wait {opts.max_wait_ms:g} ms, "
         f"image mode {opts.image_mode}{', token required' if opts.token else ''}"
-        + (f", compiled ({opts.compile})" if opts.compile else ", eager")
+        + (f", compiled ({spec.compile})" if spec.compile else ", eager")
     )
     print(f"team-vla serve: listening on http://{shown}:{port}", flush=True)
     config = uvicorn.Config(
