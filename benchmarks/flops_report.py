@@ -20,7 +20,7 @@ from team_vla.flops.oft import (
     token_counts,
 )
 from team_vla.bench.timing import environment, write_json
-from team_vla.models.openvla_oft.config import OFTConfig
+from team_vla.models.prismatic.config import OFTConfig
 
 
 def main() -> None:

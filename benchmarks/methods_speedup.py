@@ -109,7 +109,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         cfg = cfg.with_(text=replace(cfg.text, num_hidden_layers=args.layers))
     depth = cfg.text.num_hidden_layers
     t0 = time.perf_counter()
-    model = OpenVLAOFT.random(cfg, seed=0, dtype=dtype).to(device).eval()
+    model = OpenVLAOFT.random(cfg, seed=0, dtype=dtype, device=device)  # built on the meta device, filled on the target (no 15 GB host copy)
     print(f"built {args.config} model ({depth} layers) in {time.perf_counter() - t0:.1f} s ({args.dtype}, {device})",
           flush=True)
     label = f"{args.config} ({depth} layers{', truncated' if args.layers else ''}), {args.dtype}, {device}"

@@ -32,6 +32,7 @@ import torch
 
 from team_vla import TeamConfig, compress
 from team_vla.flops.pi0 import pi0_analytic_flops
+from team_vla.bench.harness import make_timer
 from team_vla.bench.timing import environment, write_json
 from team_vla.compress import Compressor
 from team_vla.models.pi0 import Pi0, Pi0Config
@@ -122,12 +123,15 @@ def main() -> None:
     parser.add_argument("--json", default=None)
     parser.add_argument("--depth", type=int, default=None, help="Gemma layers (VLM and expert); default the config's")
     parser.add_argument("--vision-depth", type=int, default=None, help="SigLIP layers; default the config's")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:N]: the model is built there (meta, then filled)")
     args = parser.parse_args()
     cfg = {"full": Pi0Config.pi0(), "pi05": Pi0Config.pi05(), "tiny": Pi0Config.tiny()}[args.config]
     cfg = shrink_depth(cfg, args.depth, args.vision_depth)
     dtype = torch.bfloat16 if args.dtype == "bfloat16" else torch.float32
     t0 = time.perf_counter()
-    model = Pi0.random(cfg, seed=0, dtype=dtype)
+    device = torch.device(args.device)
+    model = Pi0.random(cfg, seed=0, dtype=dtype, device=device)
+    timer = make_timer(device)  # CUDA events on a GPU (the actions stay on the device), perf_counter on a CPU
     n_params = sum(p.numel() for p in model.parameters())
     print(f"built {args.config} pi0 ({n_params / 1e9:.3f} B unique parameters, {args.dtype}) in {time.perf_counter() - t0:.1f} s")
     x = make_inputs(cfg)
@@ -141,9 +145,7 @@ def main() -> None:
             compress(model, method)
             model.config = cfg.with_(drop_masked_slots=drop)
             with torch.inference_mode():
-                t = time.perf_counter()
-                model.sample_actions(**x)
-                t_total = time.perf_counter() - t
+                t_total = timer.time_ms(lambda: model.sample_actions(**x)) / 1e3
                 stats = model.last_stats
                 t_prefix = (stats.timings_ms["vision"] + stats.timings_ms["prefix"]) / 1e3
                 if rnd == 0:  # positions computed per layer (padding included), for the FLOPs
@@ -199,6 +201,7 @@ def main() -> None:
             print(f"{'':28s} method's own time (warm-up round): {info[name]['method_ms']}")
     print("load average (1 min) before each round:", [round(r["loadavg_1m_before"], 2) for r in load])
     write_json(args.json, {"benchmark": "pi0_speedup", "config": args.config, "dtype": args.dtype,
+                           "device": str(device), "timer": timer.kind,
                            "depth": cfg.vlm.depth, "vision_depth": cfg.vision.num_hidden_layers,
                            "repeats": args.repeats, "params": n_params, "results": rows, "load": load,
                            "environment": environment()})

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from team_vla.bench.timing import environment, write_json
-from team_vla.models.openvla_oft.image import official_client_frame
+from team_vla.models.prismatic.image import official_client_frame
 from team_vla.serve import PolicyClient
 from team_vla.serve.process import ServerProcess
 

@@ -49,7 +49,7 @@ def main() -> None:
     device = torch.device(args.device)
     t0 = time.perf_counter()
     cfg = OFTConfig.full_size() if args.config == "full" else OFTConfig.tiny()
-    model = OpenVLAOFT.random(cfg, seed=0, dtype=dtype).to(device).eval()
+    model = OpenVLAOFT.random(cfg, seed=0, dtype=dtype, device=device)  # built on the meta device, filled on the target (no 15 GB host copy)
     print(f"built {args.config} model in {time.perf_counter() - t0:.1f} s ({args.dtype}, {device})", flush=True)
     model.profile_layers = args.profile_layers
     frames, proprio = make_inputs(0)

@@ -53,7 +53,7 @@ def tf_frames(golden_dir: Path) -> dict:
 
 
 def _write_case(golden: Path, case: str, folder: Path) -> Path:
-    from team_vla.models.openvla_oft.recipe import write_official_checkpoint
+    from team_vla.models.prismatic.recipe import write_official_checkpoint
 
     cfg = json.loads((golden / f"config_{case}.json").read_text())
     return write_official_checkpoint(
@@ -82,7 +82,7 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``OFTConfig.tiny()`` with recipe weights (= ``OpenVLAOFT.random(tiny, seed=0)``), 2 shards."""
     from team_vla.models.openvla_oft import OFTConfig, write_official_checkpoint
     from team_vla.models.openvla_oft.model import model_names_shapes
-    from team_vla.models.openvla_oft.stats import synthetic_libero_stats
+    from team_vla.models.prismatic.stats import synthetic_libero_stats
 
     config = OFTConfig.tiny()
     return write_official_checkpoint(
@@ -120,7 +120,7 @@ def write_openvla_case(golden: Path, case: str, folder: Path) -> Path:
     says) as an official OpenVLA folder: sharded safetensors, config.json, statistics."""
     import torch
 
-    from team_vla.models.openvla_oft.recipe import write_official_checkpoint
+    from team_vla.models.prismatic.recipe import write_official_checkpoint
 
     cfg = json.loads((golden / f"config_{case}.json").read_text())
     scale = cfg.get("lm_head_action_rows_scale")

@@ -12,7 +12,7 @@ from team_vla.compress.layout import bucket_width, check_buckets
 from team_vla.models.openvla.config import OpenVLAConfig
 from team_vla.models.openvla.model import OpenVLA
 from team_vla.models.openvla_oft import OpenVLAOFT
-from team_vla.models.openvla_oft.config import OFTConfig
+from team_vla.models.prismatic.config import OFTConfig
 from team_vla.models.pi0.config import Pi0Config
 from team_vla.models.pi0.model import Pi0
 

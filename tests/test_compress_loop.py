@@ -104,7 +104,7 @@ def test_a_merge_before_the_mlp_runs_per_row_in_a_rowwise_batch() -> None:
     batch of two equals that row alone, and each MLP's token count is recorded per row."""
     import team_vla
     from team_vla.methods.tome import ToMeCompressor, ToMeOptions
-    from team_vla.serve.rows import RowwiseCompressor
+    from team_vla.compress.wrappers.rows import RowwiseCompressor
 
     from methods_helpers import batch_inputs, single, small_model
 

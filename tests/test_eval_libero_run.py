@@ -60,7 +60,7 @@ def _frame_distance(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 def test_observations_and_actions_follow_the_protocol_on_real_frames(golden_dir: Path) -> None:
     """libero_spatial task 0, initial state 0, env seed 0, after the 10 no-ops: the frames and
     state the policy gets are the ones the official pipeline rendered for the golden file."""
-    from team_vla.models.openvla_oft.image import libero_pipeline
+    from team_vla.models.prismatic.image import libero_pipeline
 
     golden = np.load(golden_dir / "preprocess_tf.npz")
     task = list_tasks("libero_spatial")[0]

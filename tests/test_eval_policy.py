@@ -83,7 +83,7 @@ def test_checkpoint_fingerprint(tmp_path: Path) -> None:
 
 
 def test_statistics_key_resolves_as_the_official_eval() -> None:
-    from team_vla.models.openvla_oft.stats import suite_unnorm_key, synthetic_libero_stats
+    from team_vla.models.prismatic.stats import suite_unnorm_key, synthetic_libero_stats
 
     stats = synthetic_libero_stats()
     assert suite_unnorm_key(stats, "libero_goal") == "libero_goal_no_noops"

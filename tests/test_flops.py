@@ -12,7 +12,7 @@ from team_vla.flops.oft import (
     team_method_flops,
     token_counts,
 )
-from team_vla.models.openvla_oft.config import OFTConfig
+from team_vla.models.prismatic.config import OFTConfig
 
 
 @pytest.fixture(scope="module")

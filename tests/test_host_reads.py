@@ -115,7 +115,7 @@ def test_lazy_statistics_equal_reading_the_device_at_every_layer(model, name: st
         return layout.lengths().tolist()
 
     monkeypatch.setattr(loop, "layer_lengths", eager_lengths)
-    from team_vla.models.openvla_oft import backbone
+    from team_vla.models.prismatic import backbone
 
     monkeypatch.setattr(backbone, "layer_lengths", eager_lengths)
     eager = run()

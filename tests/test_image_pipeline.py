@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from team_vla.models.openvla_oft import image as im
+from team_vla.models.prismatic import image as im
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 FRAMES = [f"{s}_{v}" for s in SUITES for v in ("agentview", "wrist")]

@@ -28,8 +28,8 @@ from team_vla.methods.sparsevlm import (
     select_raters,
 )
 from team_vla.methods.tome import ToMeOptions, bipartite_merge, unrotate_keys
-from team_vla.models.openvla_oft.backbone import LlamaAttention, apply_rope, key_padding_masks, rope_cos_sin
-from team_vla.models.openvla_oft.config import LlamaTextConfig
+from team_vla.models.prismatic.backbone import LlamaAttention, apply_rope, key_padding_masks, rope_cos_sin
+from team_vla.models.prismatic.config import LlamaTextConfig
 
 from methods_helpers import hand_state, kept_visual_ids, segments
 

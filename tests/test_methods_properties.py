@@ -12,8 +12,8 @@ from hypothesis import strategies as st
 from team_vla.compress.api import make_compressor
 from team_vla.compress.base import SequenceState
 from team_vla.compress.layout import Role, TokenLayout
-from team_vla.models.openvla_oft.backbone import LlamaBackbone
-from team_vla.models.openvla_oft.config import LlamaTextConfig
+from team_vla.models.prismatic.backbone import LlamaBackbone
+from team_vla.models.prismatic.config import LlamaTextConfig
 
 from methods_helpers import segments
 

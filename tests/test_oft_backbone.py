@@ -9,8 +9,8 @@ from torch import Tensor
 from team_vla.compress.base import Compressor, SequenceState
 from team_vla.compress.layout import Role
 from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
-from team_vla.models.openvla_oft.backbone import RMSNorm, key_padding_masks, rope_cos_sin
-from team_vla.models.openvla_oft.config import TEMPLATE_SUFFIX
+from team_vla.models.prismatic.backbone import RMSNorm, key_padding_masks, rope_cos_sin
+from team_vla.models.prismatic.config import TEMPLATE_SUFFIX
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ from safetensors.torch import load_file
 
 from team_vla.compress.layout import Role
 from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
-from team_vla.models.openvla_oft.config import TEMPLATE_SUFFIX
-from team_vla.models.openvla_oft.stats import LIBERO_KEYS
+from team_vla.models.prismatic.config import TEMPLATE_SUFFIX
+from team_vla.models.prismatic.stats import LIBERO_KEYS
 
 #: batch vs single, float32: reordered sums of the 2-layer tiny model (tests/bounds.py: 4 * sqrt(600) *
 #: 2**-24 = 5.8e-6 relative), atol on O(1) actions

@@ -12,7 +12,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
-from team_vla.models.openvla_oft.checkpoint import expected_names_shapes, unused_pattern
+from team_vla.models.prismatic.checkpoint import expected_names_shapes, unused_pattern
 
 
 def _tree_digest(folder: Path) -> dict[str, tuple[str, int]]:

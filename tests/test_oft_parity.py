@@ -12,7 +12,7 @@ from safetensors.torch import load_file
 
 from team_vla.compress.layout import Role
 from team_vla.models.openvla_oft import OpenVLAOFT
-from team_vla.models.openvla_oft.recipe import recipe_tensor
+from team_vla.models.prismatic.recipe import recipe_tensor
 
 TOL = dict(rtol=1e-4, atol=1e-4)  # the golden README's recommended float32 tolerance
 

@@ -10,8 +10,8 @@ import pytest
 import torch
 from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
 
-from team_vla.models.openvla_oft import image as im
-from team_vla.models.openvla_oft.processor import (
+from team_vla.models.prismatic import image as im
+from team_vla.models.prismatic.processor import (
     EMPTY_PIECE_ID,
     PROMPT_PREFIX,
     PROMPT_SUFFIX,

@@ -19,9 +19,9 @@ from team_vla.compress.layout import Role, TokenLayout
 from team_vla.eval.protocol import gripper_transform
 from team_vla.models.openvla.sequence import prefill_segments
 from team_vla.models.openvla.tokens import bin_centers, detokenize
-from team_vla.models.openvla_oft.checkpoint import expected_names_shapes, unused_pattern
-from team_vla.models.openvla_oft.recipe import write_official_checkpoint
-from team_vla.models.openvla_oft.stats import synthetic_libero_stats, unnormalize_actions
+from team_vla.models.prismatic.checkpoint import expected_names_shapes, unused_pattern
+from team_vla.models.prismatic.recipe import write_official_checkpoint
+from team_vla.models.prismatic.stats import synthetic_libero_stats, unnormalize_actions
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tiny models on a shared 2-core machine
 

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from team_vla.models.openvla_oft.image import TOWER_NORMS
-from team_vla.models.openvla_oft.processor import OFTProcessor
-from team_vla.models.openvla_oft.preprocessor_config import read_tower_norms
+from team_vla.models.prismatic.image import TOWER_NORMS
+from team_vla.models.prismatic.processor import OFTProcessor
+from team_vla.models.prismatic.preprocessor_config import read_tower_norms
 
 #: the fields of the released OpenVLA-OFT preprocessor_config.json that matter here
 OFFICIAL = {
@@ -67,7 +67,7 @@ def test_read_normalisation_is_the_one_used(tmp_path: Path) -> None:
     assert norms[1][0] == (0.5000004, 0.5, 0.5)
     frame = np.full((224, 224, 3), 128, dtype=np.uint8)
     proc = OFTProcessor.synthetic(tower_norms=norms, center_crop=False)
-    from team_vla.models.openvla_oft.image import normalize_for_towers
+    from team_vla.models.prismatic.image import normalize_for_towers
 
     out = normalize_for_towers(frame, norms=norms)
     assert float(out[3, 0, 0]) == pytest.approx((128 / 255 - 0.5000004) / 0.5, abs=1e-7)

@@ -14,9 +14,9 @@ import torch
 from team_vla import TeamConfig, compressed
 from team_vla.compress.layout import Role
 from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
-from team_vla.models.openvla_oft.config import TEMPLATE_PREFIX, TEMPLATE_SUFFIX
-from team_vla.models.openvla_oft.processor import OFTProcessor
-from team_vla.models.openvla_oft.sequence import default_prompt_roles
+from team_vla.models.prismatic.config import TEMPLATE_PREFIX, TEMPLATE_SUFFIX
+from team_vla.models.prismatic.processor import OFTProcessor
+from team_vla.models.prismatic.sequence import default_prompt_roles
 
 EXTRA_INSTRUCTIONS = [
     "put both the alphabet soup and the tomato sauce in the basket",

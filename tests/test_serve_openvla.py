@@ -19,7 +19,7 @@ from team_vla import cli
 from team_vla.cli.serve_command import validate_serve_args
 from team_vla.eval.policy import OpenVLAPolicy
 from team_vla.families import PolicySpec, build_policy
-from team_vla.models.openvla_oft.image import normalize_for_towers, processor_frame
+from team_vla.models.prismatic.image import normalize_for_towers, processor_frame
 from team_vla.serve.engine import Engine, Sessions
 from team_vla.serve.openvla_wire import parse_openvla_request
 from team_vla.serve.prepare import Preparer

@@ -22,7 +22,7 @@ import pytest
 
 from team_vla.eval.policy import OFTPolicy
 from team_vla.families import PolicySpec, build_policy
-from team_vla.models.openvla_oft.image import official_client_frame
+from team_vla.models.prismatic.image import official_client_frame
 from team_vla.serve import PolicyClient, ServerError
 from team_vla.serve.process import ServerProcess
 from team_vla.serve.wire import encode_array

@@ -21,7 +21,7 @@ from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
 from team_vla.serve import wire
 from team_vla.serve.engine import Batcher, Engine
 from team_vla.serve.prepare import Prepared, Preparer
-from team_vla.serve.rows import RowwiseCompressor, join_rows, split_rows
+from team_vla.compress.wrappers.rows import RowwiseCompressor, join_rows, split_rows
 from team_vla.serve.wire import RequestError, parse_request
 
 KEY = "libero_spatial_no_noops"
@@ -361,7 +361,7 @@ def test_the_official_clients_frame_gets_the_official_servers_model_input(tiny: 
     """The official client's frame (TensorFlow's own rotate + JPEG + resize, from the golden
     data) is only cropped and normalised in prepared mode: what the official server feeds its
     model. Treated as a raw frame (the old behaviour) it would be rotated a second time."""
-    from team_vla.models.openvla_oft.image import normalize_for_towers, official_client_frame
+    from team_vla.models.prismatic.image import normalize_for_towers, official_client_frame
 
     for view in ("agentview", "wrist"):
         sent = tf_frames[f"libero_spatial_{view}_resized"]  # what prepare_observation sends

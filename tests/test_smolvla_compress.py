@@ -12,7 +12,7 @@ from team_vla.config import TeamConfig
 from team_vla.models.smolvla import SmolVLA, SmolVLAConfig
 from team_vla.models.smolvla.presets import team_preset
 
-from test_smolvla_model import make_inputs
+from test_smolvla_model import make_inputs, rel_l2, reorder_bound
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -97,7 +97,7 @@ def test_keep_everything_equals_no_method_bit_for_bit(tiny: SmolVLA) -> None:
 
 def test_every_registered_method_on_smolvla_is_deterministic_and_batch_equals_singles(tiny: SmolVLA) -> None:
     """Each method: finite actions that differ from the full model, the same twice after a reset,
-    and a batch of 3 = 3 singles (same kept patches, actions within float32 reduction noise)."""
+    and a batch of 3 = 3 singles (same kept patches, actions to the float32 reordering bound)."""
     x = make_inputs(tiny, 3, seed=1)
     plain = tiny.sample_actions(**x, num_steps=STEPS)
     ran = []
@@ -115,7 +115,8 @@ def test_every_registered_method_on_smolvla_is_deterministic_and_batch_equals_si
                 singles += tiny.last_stats.kept_patches
             if name not in BATCH_DEPENDENT:
                 assert singles == kept, name
-                torch.testing.assert_close(torch.cat(outs), a, rtol=1e-5, atol=1e-5, msg=name)  # batch vs singles: reordered float32 sums (tests/bounds.py)
+                for i, out in enumerate(outs):
+                    assert rel_l2(out, a[i : i + 1]) <= reorder_bound(tiny, STEPS), name  # batch vs singles: reordered float32 sums (tests/bounds.py)
         assert bool(torch.isfinite(a).all()), name
         if name != "none":
             assert not torch.allclose(a, plain), f"{name} left the actions unchanged"

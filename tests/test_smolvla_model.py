@@ -27,12 +27,29 @@ def make_inputs(model: SmolVLA, batch: int, seed: int = 0) -> dict[str, torch.Te
     return x
 
 
-def assert_batch_equals_singles(model: SmolVLA, x: dict[str, torch.Tensor]) -> None:
-    """A batch gives each sample what it gives alone (float32 reduction order: 1e-5)."""
-    batch = model.sample_actions(**x)
+def reorder_bound(model: SmolVLA, steps: int) -> float:
+    """How far two float32 runs that differ only in their sums' order may differ (``tests/bounds.py``):
+    the layers on the path (tower blocks, prefix layers, every expert layer of every step), the
+    widest sum (a tower attention row over the 1024 patches, or the connector's 16 x D inputs)."""
+    from bounds import reordered_rel_l2
+
+    cfg = model.config
+    layers = cfg.vision.num_hidden_layers + cfg.num_vlm_layers + steps * cfg.num_vlm_layers
+    widest = max(cfg.vision.num_patches, cfg.scale_factor**2 * cfg.vision.hidden_size, cfg.text.mlp_dim)
+    return reordered_rel_l2(layers, widest)
+
+
+def rel_l2(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.double() - b.double()).norm() / b.double().norm())
+
+
+def assert_batch_equals_singles(model: SmolVLA, x: dict[str, torch.Tensor], steps: int | None = None) -> None:
+    """A batch gives each sample what it gives alone, to the float32 reordering bound."""
+    steps = steps or model.config.num_steps
+    batch = model.sample_actions(**x, num_steps=steps)
     for i in range(batch.shape[0]):
-        one = model.sample_actions(**{k: v[i : i + 1] for k, v in x.items()})
-        torch.testing.assert_close(batch[i : i + 1], one, rtol=1e-5, atol=1e-5)  # reordered float32 sums (tests/bounds.py)
+        one = model.sample_actions(**{k: v[i : i + 1] for k, v in x.items()}, num_steps=steps)
+        assert rel_l2(batch[i : i + 1], one) <= reorder_bound(model, steps)  # reordered float32 sums (tests/bounds.py)
 
 
 def test_smolvla_random_is_deterministic_and_batch_equals_singles(tiny: SmolVLA) -> None:

@@ -6,8 +6,8 @@ own files. Bounds (``assert_golden``): relative L2 <= 1e-4 and max abs <= 2e-3, 
 README's recommended float32 tolerance. Where the number comes from: both sides compute in
 float32 (eps 1.2e-7) with different reduction orders (SDPA vs LeRobot's eager matmul-softmax,
 our RoPE angles vs LeRobot's); the error compounds over at most 2 tower + 16 prefix + 16 expert
-layers x 10 Euler steps, and measured end to end it is 3e-7 relative (``docs/smolvla.md``),
-so 1e-4 leaves >300x room while the smallest known mistake in the README's sensitivity table
+layers x 10 Euler steps, and measured the worst intermediate is 1.2e-6 relative, the chunk 3e-7
+(``docs/smolvla.md``), so 1e-4 leaves ~80x room while the smallest known mistake in the README's sensitivity table
 (the state token visible to image/text queries) moves the chunk by 2.7e-3 relative, 27x above
 it. Token ids, masks and position ids must be equal exactly. Prefix rows and keys are compared
 only where ``prefix_pad_masks`` is 1 (the README: a padding query row is meaningless), and our
@@ -34,13 +34,16 @@ def rel_l2(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a.double() - b.double()).norm() / b.double().norm().clamp_min(1e-30))
 
 
-def assert_golden(ours: torch.Tensor, ref: torch.Tensor, what: str, report: dict | None = None) -> None:
+#: max abs difference and relative L2 of every comparison made (what ``docs/smolvla.md`` lists)
+MEASURED: dict[str, tuple[float, float]] = {}
+
+
+def assert_golden(ours: torch.Tensor, ref: torch.Tensor, what: str) -> None:
     ours = torch.as_tensor(ours).to(torch.float32)
     ref = ref.to(torch.float32)
     assert tuple(ours.shape) == tuple(ref.shape), f"{what}: shape {tuple(ours.shape)} vs {tuple(ref.shape)}"
     diff = float((ours - ref).abs().max()) if ref.numel() else 0.0
-    if report is not None:
-        report[what] = diff
+    MEASURED[what] = (diff, rel_l2(ours, ref))
     assert diff <= ATOL, f"{what}: max abs {diff:.3g} > {ATOL}"
     assert rel_l2(ours, ref) <= REL_L2, f"{what}: relative L2 {rel_l2(ours, ref):.3g} > {REL_L2}"
 

@@ -20,7 +20,7 @@ from team_vla.methods.vla_cache import (
     removal_counts,
     reusable_positions,
 )
-from team_vla.serve.rows import RowwiseCompressor
+from team_vla.compress.wrappers.rows import RowwiseCompressor
 
 from methods_helpers import INSTRUCTIONS, batch_inputs, frames, single, small_model
 

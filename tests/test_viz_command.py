@@ -15,7 +15,7 @@ from PIL import Image
 
 from team_vla import cli
 from team_vla.compress.base import Compressor, SequenceState
-from team_vla.compress.kept_trace import trace_kept
+from team_vla.compress.wrappers.kept_trace import trace_kept
 from team_vla.eval import libero_env
 from team_vla.eval.protocol import NOOP_ACTION, NUM_NOOP_STEPS, episode_seed
 from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT

@@ -15,7 +15,7 @@ from methods_helpers import hand_state, segments  # noqa: E402
 
 import team_vla  # noqa: E402
 from team_vla.compress.api import make_compressor, make_options  # noqa: E402
-from team_vla.compress.kept_trace import KeptSetRecorder, trace_kept  # noqa: E402
+from team_vla.compress.wrappers.kept_trace import KeptSetRecorder, trace_kept  # noqa: E402
 from team_vla.compress.layout import Role  # noqa: E402
 from team_vla.compress.team import TeamCompressor  # noqa: E402
 from team_vla.compress.team_trace import TeamTracer, trace_team  # noqa: E402

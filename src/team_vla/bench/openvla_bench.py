@@ -7,7 +7,8 @@ model as the same-run baseline. Per configuration: median and p90 of the query, 
 and the decode time; the paired speed-up (median over rounds of full / config) of each; the
 prefill length and the keys each decode step reads per layer; FLOPs % of the full query at
 the real 7B shape from the recorded trace (``flops.openvla``). On a CPU without native
-bfloat16 the model runs float32 with ``layers`` decoder layers (default 4), labelled so.
+bfloat16 the model runs float32 with ``layers`` decoder layers (default 4), labelled so;
+``layers=None`` runs every layer (``team-vla bench --model openvla`` on a GPU: 32, bfloat16).
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def _query(model: Any, spec: Any, frame: np.ndarray, instruction: str) -> tuple[
 
 
 def run_openvla_bench(
-    layers: int = 4,
+    layers: int | None = 4,
     repeats: int = 5,
     warmup: int = 1,
     methods: Sequence[str] = OPENVLA_METHODS,
@@ -75,6 +76,8 @@ def run_openvla_bench(
     from team_vla.bench.harness import make_inputs, paired_ratio, p90
 
     cfg = base if base is not None else OpenVLAConfig.full_size()
+    full_depth = OpenVLAConfig.full_size().text.num_hidden_layers  # the 7B's 32: fewer is labelled truncated
+    layers = cfg.text.num_hidden_layers if layers is None else layers  # None: the whole model
     cfg = cfg.with_(text=replace(cfg.text, num_hidden_layers=layers))
     model = OpenVLA.random(cfg, seed=0, dtype=dtype, device=device, fast=True)
     specs = openvla_specs(model, methods)
@@ -125,8 +128,9 @@ def run_openvla_bench(
         row["flops_percent_7b"] = 100 * row["flops_percent_7b"] / full_flops
     return {
         "model": "openvla",
-        "shape": f"OpenVLA at hidden {cfg.text.hidden_size} (towers {list(cfg.timm_model_ids)}), {layers} of 32 "
-        f"decoder layers [TRUNCATED], {str(dtype).replace('torch.', '')}, random weights, device {device}",
+        "shape": f"OpenVLA at hidden {cfg.text.hidden_size} (towers {list(cfg.timm_model_ids)}), {layers} of {full_depth} "
+        f"decoder layers{' [TRUNCATED]' if layers < full_depth else ''}, {str(dtype).replace('torch.', '')}, random weights, "
+        f"device {device}",
         "threads": torch.get_num_threads(),
         "repeats": repeats,
         "warmup": warmup,

@@ -76,11 +76,14 @@ def bench_openvla(args: argparse.Namespace, methods: list[str] | None) -> int:
 
     if args.config != "full":
         raise ValueError("--model openvla times the 7B width (--config full)")
-    dtype = {"float32": torch_dtype("float32"), None: torch_dtype("float32"), "bfloat16": torch_dtype("bfloat16")}
+    # a GPU runs the whole 7B (32 layers, bfloat16); a CPU the labelled 4-layer float32 width
+    on_gpu = str(args.device).startswith("cuda")
+    default = "bfloat16" if on_gpu else "float32"
+    dtype = {"float32": torch_dtype("float32"), None: torch_dtype(default), "bfloat16": torch_dtype("bfloat16")}
     if args.dtype not in dtype:
         raise ValueError(f"--dtype {args.dtype!r}: expected float32 or bfloat16 for --model openvla")
     out = out_dir(args.out)
-    result = run_openvla_bench(layers=args.fallback_layers or 4, repeats=args.repeats, warmup=args.warmup,
+    result = run_openvla_bench(layers=args.fallback_layers or (None if on_gpu else 4), repeats=args.repeats, warmup=args.warmup,
                                methods=methods or OPENVLA_METHODS, dtype=dtype[args.dtype], device=args.device, log=log)
     result["command"] = command_line(args)
     path = Path(out) / "bench_openvla.json"

@@ -180,10 +180,10 @@ def _value(v: Any) -> str:
 
 def cmd_viz(args: argparse.Namespace) -> int:
     from team_vla.compress.api import backbone_depth, make_compressor, make_options
-    from team_vla.compress.kept_trace import trace_kept
+    from team_vla.compress.wrappers.kept_trace import trace_kept
     from team_vla.compress.team_trace import trace_team
     from team_vla.eval.policy import fit_to_depth
-    from team_vla.models.openvla_oft.stats import suite_unnorm_key
+    from team_vla.models.prismatic.stats import suite_unnorm_key
     from team_vla.viz.figures import method_figure, team_figure
     from team_vla.viz.scene import VIEW_NAMES, displayed_frames, query
 

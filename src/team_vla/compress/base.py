@@ -194,10 +194,38 @@ class CompressionStats:
 
     def __getattribute__(self, name: str) -> Any:
         if name in _LAZY_FIELDS:
-            pending = object.__getattribute__(self, "__dict__").get("_pending")
+            d = object.__getattribute__(self, "__dict__")
+            pending = d.get("_pending")
             if pending and (name == "as_dict" or any(n == name for n, _, _ in pending)):
                 object.__getattribute__(self, "resolve")()
+            if d.get("_events") and name in ("timings_ms", "as_dict"):
+                object.__getattribute__(self, "_resolve_events")()
         return object.__getattribute__(self, name)
+
+    def add_time(self, key: str, ms: float) -> None:
+        """Add ``ms`` to stage ``key`` (a host-timed stage: nothing to wait for)."""
+        t = object.__getattribute__(self, "timings_ms")
+        t[key] = t.get(key, 0.0) + ms
+
+    def add_events(self, key: str, start: Any, end: Any) -> None:
+        """Add the time between two recorded CUDA events to stage ``key`` at the first read of
+        ``timings_ms`` (after the forward: recording an event does not wait for the device)."""
+        object.__getattribute__(self, "__dict__").setdefault("_events", []).append((key, start, end))
+
+    def take_timings(self, other: "CompressionStats") -> None:
+        """Add ``other``'s stage times to these, its pending events still pending (no wait)."""
+        od = object.__getattribute__(other, "__dict__")
+        for key, ms in object.__getattribute__(other, "timings_ms").items():
+            self.add_time(key, ms)
+        for key, start, end in od.pop("_events", []):
+            self.add_events(key, start, end)
+
+    def _resolve_events(self) -> None:
+        events = object.__getattribute__(self, "__dict__").pop("_events", [])
+        if events:
+            events[-1][2].synchronize()  # the last recorded: every earlier one has completed too
+        for key, start, end in events:
+            self.add_time(key, float(start.elapsed_time(end)))
 
     def defer(self, name: str, value: Deferred) -> None:
         """Set field ``name`` to ``value`` (a device tensor, or a function of some) at its first read."""
@@ -375,19 +403,33 @@ class Compressor:
 
 
 class Timer:
-    """Wall-clock timer for a method's own overhead (synchronises CUDA if in use)."""
+    """Time one stage of a forward (vision, backbone, head, a method's own work) into
+    ``stats.timings_ms[key]`` (ms, summed over repeats of the key).
+
+    On CUDA it records a pair of CUDA events on the current stream and never waits: the
+    elapsed times are read at the first read of ``timings_ms``, after the forward, with one
+    wait for the last event. (Synchronising around every stage drained the queue 8-12 times a
+    forward, which slowed the short compressed and compiled forwards most.) The time is the
+    device's, from the stage's first queued kernel to its last, so host work inside a stage
+    that the device does not wait for is not in it. On the CPU it is wall-clock
+    (``perf_counter``), the work being done when the call returns.
+    """
 
     def __init__(self, stats: CompressionStats, key: str, device: torch.device) -> None:
         self.stats, self.key, self.device = stats, key, device
 
     def __enter__(self) -> "Timer":
         if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        self.t0 = time.perf_counter()
+            self.start = torch.cuda.Event(enable_timing=True)
+            self.start.record()
+        else:
+            self.t0 = time.perf_counter()
         return self
 
     def __exit__(self, *exc: object) -> None:
         if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        dt = (time.perf_counter() - self.t0) * 1e3
-        self.stats.timings_ms[self.key] = self.stats.timings_ms.get(self.key, 0.0) + dt
+            end = torch.cuda.Event(enable_timing=True)
+            end.record()
+            self.stats.add_events(self.key, self.start, end)
+        else:
+            self.stats.add_time(self.key, (time.perf_counter() - self.t0) * 1e3)

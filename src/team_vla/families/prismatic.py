@@ -29,7 +29,7 @@ def _config(spec: Any, tiny: Any) -> Any:
 
 
 def _unnorm_key(model: Any, suite: str) -> str:
-    from team_vla.models.openvla_oft.stats import suite_unnorm_key
+    from team_vla.models.prismatic.stats import suite_unnorm_key
 
     return suite_unnorm_key(model.norm_stats, suite)  # as the official eval resolves it
 

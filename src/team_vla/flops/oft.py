@@ -234,7 +234,7 @@ def oft_counted_flops(model: nn.Module, seq_len_per_layer: list[int]) -> StageFl
     Each decoder layer runs at its own sequence length with no padding mask (the SDPA
     path), which is what a batch-1 compressed forward executes.
     """
-    from team_vla.models.openvla_oft.backbone import rope_cos_sin
+    from team_vla.models.prismatic.backbone import rope_cos_sin
 
     cfg = model.config
     device, dtype = torch.device("meta"), torch.float32

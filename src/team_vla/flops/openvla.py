@@ -111,7 +111,7 @@ def openvla_counted_flops(model: nn.Module, seq_len_per_layer: list[int], steps:
     """The same query counted by ``FlopCounterMode`` on the meta device (no compression:
     each prefill layer at its length with SDPA's causal path, each decode step through the
     decoder layer with a cache of that layer's prefill keys)."""
-    from team_vla.models.openvla_oft.backbone import rope_cos_sin
+    from team_vla.models.prismatic.backbone import rope_cos_sin
 
     cfg = model.config
     text = cfg.text

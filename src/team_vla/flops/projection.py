@@ -53,7 +53,7 @@ def prompt_tokens(instruction: str) -> tuple[int, int]:
 
 @functools.lru_cache(maxsize=1)
 def _processor() -> Any:
-    from team_vla.models.openvla_oft.processor import OFTProcessor
+    from team_vla.models.prismatic.processor import OFTProcessor
 
     return OFTProcessor.synthetic()
 

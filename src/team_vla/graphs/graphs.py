@@ -25,6 +25,13 @@ RECOMPILE_LIMIT = 256
 MODES = ("default", "max-autotune", "reduce-overhead")
 
 
+def mode_uses_cudagraphs(mode: str) -> bool:
+    """True if inductor's ``mode`` captures CUDA graphs (``torch._inductor.list_mode_options``)."""
+    import torch._inductor
+
+    return bool(torch._inductor.list_mode_options(mode).get("triton.cudagraphs", False))
+
+
 def check_mode(mode: object) -> str:
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -89,10 +96,16 @@ class ModelGraphs:
         self.met = set()
 
     # ------------------------------------------------------------------ calls
+    @property
+    def uses_cudagraphs(self) -> bool:
+        """Whether the mode captures CUDA graphs: inductor's own options for it say so
+        (``reduce-overhead`` and ``max-autotune`` both set ``triton.cudagraphs``)."""
+        return self.backend == "inductor" and mode_uses_cudagraphs(self.mode)
+
     def begin_forward(self) -> None:
-        """A new forward starts: under "reduce-overhead" (CUDA graphs) the outputs of the last
-        one may be overwritten from here on (what cudagraph trees call a new step)."""
-        if self.mode == "reduce-overhead" and self.backend == "inductor":
+        """A new forward starts: under a CUDA-graph mode the outputs of the last one may be
+        overwritten from here on (what cudagraph trees call a new step)."""
+        if self.uses_cudagraphs:
             torch.compiler.cudagraph_mark_step_begin()
 
     def run(self, name: str, module: Callable[..., Any], *args: Any) -> Any:

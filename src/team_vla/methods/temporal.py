@@ -46,7 +46,7 @@ def check_single_sample(state: SequenceState, method: str) -> None:
     if b != 1:
         raise ValueError(
             f"method {method!r} keeps one episode's state, so a forward must hold one sample, got batch size {b}; "
-            "to step B episodes together give each its own compressor (team_vla.serve.rows.RowwiseCompressor)"
+            "to step B episodes together give each its own compressor (team_vla.compress.wrappers.rows.RowwiseCompressor)"
         )
 
 

@@ -8,7 +8,7 @@ How batching and per-episode state combine:
   so its answer depends only on its own inputs.
 * The batcher gathers up to ``max_batch`` requests, waiting at most ``max_wait_s`` after
   the first one arrived, into one batched ``predict_action``; row ``i`` runs its own
-  episode's compressor (:class:`~team_vla.serve.rows.RowwiseCompressor`), so a batch gives
+  episode's compressor (:class:`~team_vla.compress.wrappers.rows.RowwiseCompressor`), so a batch gives
   every episode exactly what a sequence of single calls would.
 * Two requests of the same episode never share a forward: the later one waits for the
   next batch, so an episode's state advances in arrival order.
@@ -46,7 +46,7 @@ from team_vla.serve.limits import (
     DEFAULT_STATE_TTL_S,
 )
 from team_vla.serve.prepare import Prepared
-from team_vla.serve.rows import RowwiseCompressor, is_stateless
+from team_vla.compress.wrappers.rows import RowwiseCompressor, is_stateless
 from team_vla.serve.wire import RequestError
 
 log = logging.getLogger("team_vla.serve")

@@ -9,7 +9,7 @@ Facts from ``openvla/openvla`` ``vla-scripts/deploy.py`` (read, not copied):
 * The image goes through ``Image.fromarray(image).convert("RGB")``, so a grey (H, W), a
   grey + alpha (H, W, 2), an RGB (H, W, 3) or an RGBA (H, W, 4) uint8 frame is taken (the
   alpha dropped), then the HF processor (resize to 224 unless already so, normalise): no
-  rotation, no JPEG, no 90 % crop (:func:`team_vla.models.openvla_oft.image.processor_frame`).
+  rotation, no JPEG, no 90 % crop (:func:`team_vla.models.prismatic.image.processor_frame`).
 * The prompt is ``"In: What action should the robot take to {instruction.lower()}?\\nOut:"``
   (the ``v01`` system prompt is for OpenVLA v0.1 checkpoints, not served here).
 * The answer is ``predict_action``'s un-normalised (7,) float64 action, written by the

@@ -18,7 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
-from team_vla.compress.kept_trace import KeptSet
+from team_vla.compress.wrappers.kept_trace import KeptSet
 from team_vla.compress.team_trace import TeamTrace
 from team_vla.viz import overlay as ov
 

@@ -16,7 +16,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from team_vla.models.openvla_oft.image import check_frame, libero_pipeline, rotate_180
+from team_vla.models.prismatic.image import check_frame, libero_pipeline, rotate_180
 
 __all__ = ["Scene", "VIEW_NAMES", "load_png", "scene_from_pngs", "scene_from_libero", "displayed_frames", "query"]
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from team_vla.models.openvla_oft.config import OFTConfig, _need_int
+from team_vla.models.prismatic.config import OFTConfig, _need_int
 
 __all__ = ["OpenVLAConfig"]
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from team_vla.models.openvla_oft.backbone import LayerKV, LlamaBackbone, Masks, key_padding_masks, rope_cos_sin
+from team_vla.models.prismatic.backbone import LayerKV, LlamaBackbone, Masks, key_padding_masks, rope_cos_sin
 
 __all__ = ["Generation", "decode_step", "greedy_generate"]
 

@@ -34,16 +34,16 @@ from team_vla.models.openvla.config import OpenVLAConfig
 from team_vla.models.openvla.generate import greedy_generate
 from team_vla.models.openvla.sequence import assemble_prefill
 from team_vla.models.openvla.tokens import detokenize
-from team_vla.models.openvla_oft import checkpoint as ckpt
-from team_vla.models.openvla_oft.backbone import LayerKV, LlamaBackbone
-from team_vla.models.openvla_oft.config import PROMPT_END_TOKEN
-from team_vla.models.openvla_oft.image import TOWER_NORMS, frames_from_pixel_values
-from team_vla.models.openvla_oft.model import PrismaticProperties, ProcessorSlot, check_load_dtype, load_checked
-from team_vla.models.openvla_oft.projector import FusedProjector
-from team_vla.models.openvla_oft.recipe import random_model
-from team_vla.models.openvla_oft.sequence import PromptRow, checked_prompt_rows
-from team_vla.models.openvla_oft.stats import resolve_unnorm_key, synthetic_libero_stats, unnormalize_actions
-from team_vla.models.openvla_oft.vision import FusedVisionBackbone
+from team_vla.models.prismatic import checkpoint as ckpt
+from team_vla.models.prismatic.backbone import LayerKV, LlamaBackbone
+from team_vla.models.prismatic.config import PROMPT_END_TOKEN
+from team_vla.models.prismatic.image import TOWER_NORMS, frames_from_pixel_values
+from team_vla.models.prismatic.model import PrismaticProperties, ProcessorSlot, check_load_dtype, load_checked
+from team_vla.models.prismatic.projector import FusedProjector
+from team_vla.models.prismatic.recipe import random_model
+from team_vla.models.prismatic.sequence import PromptRow, checked_prompt_rows
+from team_vla.models.prismatic.stats import resolve_unnorm_key, synthetic_libero_stats, unnormalize_actions
+from team_vla.models.prismatic.vision import FusedVisionBackbone
 
 __all__ = ["OpenVLA", "OpenVLAOutput"]
 
@@ -228,7 +228,7 @@ class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
         bins, normalized = detokenize(action_ids.cpu().numpy(), cfg.token_vocab_size, cfg.n_action_bins)
         stats = self._compressor.stats
         stats.decode_kv_len_per_layer = gen.cache_lengths
-        stats.timings_ms.update(timing.timings_ms)
+        stats.take_timings(timing)  # CUDA events stay pending: no wait inside the forward
         self.last_stats = stats
         return OpenVLAOutput(
             generated_ids=gen.ids,

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from team_vla.compress.layout import Role, Segment, TokenLayout
-from team_vla.models.openvla_oft.sequence import PromptRow, pad_right, role_runs
+from team_vla.models.prismatic.sequence import PromptRow, pad_right, role_runs
 
 __all__ = ["prefill_segments", "assemble_prefill"]
 

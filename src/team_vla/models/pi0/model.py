@@ -306,11 +306,15 @@ class Pi0(CompressorHost, nn.Module):
         return ckpt.save_folder(self, folder, kind, stats, tokenizer)
 
     # ------------------------------------------------------------------ prefix
-    def embed_images(self, images: Tensor, image_masks: Tensor | None = None) -> Tensor:
+    def embed_images(
+        self, images: Tensor, image_masks: Tensor | None = None, kept_views: list[int] | None = None
+    ) -> Tensor:
         """(B, V, 3, S, S) -> (B, V, P, width) image tokens (projector output, not scaled).
 
         With ``image_masks``, SigLIP runs only on the valid views (per-image, so exact) and the
-        masked views' tokens are zeros: nobody may attend to them.
+        masked views' tokens are zeros: nobody may attend to them. ``kept_views``: the valid
+        views' flat indices ``b * V + v`` as host ints (the caller read them from its host
+        masks), so selecting them reads nothing from the device; None reads the masks.
         """
         b, v = images.shape[:2]
         flat = images.reshape(b * v, *images.shape[2:])
@@ -318,10 +322,12 @@ class Pi0(CompressorHost, nn.Module):
         p = self.config.vision.num_patches
         if image_masks is None:
             return self.run_graph("vision", self.image_tokens, flat).reshape(b, v, p, width)
-        keep = image_masks.reshape(-1)
+        if kept_views is None:
+            kept_views = image_masks.reshape(-1).nonzero().flatten().tolist()
         out = torch.zeros(b * v, p, width, dtype=self.projector.linear.weight.dtype, device=images.device)
-        if bool(keep.any()):
-            out[keep] = self.run_graph("vision", self.image_tokens, flat[keep])
+        if kept_views:
+            index = torch.tensor(kept_views, dtype=torch.long, device=images.device)
+            out.index_copy_(0, index, self.run_graph("vision", self.image_tokens, flat.index_select(0, index)))
         return out.reshape(b, v, p, width)
 
     def image_tokens(self, images: Tensor) -> Tensor:
@@ -373,14 +379,17 @@ class Pi0(CompressorHost, nn.Module):
         cfg = self.config
         drop = cfg.drop_masked_slots if drop_masked_slots is None else drop_masked_slots
         dev = self.device
+        # the layout is read from the caller's masks and ids (host tensors from the processor:
+        # no device read on a GPU), then copied over once
+        layout = prefix_layout(image_masks, tokens, token_masks, cfg.vision.grid, instruction_mask, device=dev)
+        kept_views = [i for i, ok in enumerate(image_masks.reshape(-1).tolist()) if ok]  # host ints
         images = images.to(dev)
         image_masks, tokens, token_masks = image_masks.to(dev), tokens.to(dev).long(), token_masks.to(dev)
-        img = self.embed_images(images, image_masks if drop else None)
+        img = self.embed_images(images, image_masks if drop else None, kept_views=kept_views)
         b, v, p, width = img.shape
         text = self.prefix_lm.embed_tokens(tokens)
         text = text * math.sqrt(text.shape[-1])
         hidden = torch.cat([img.reshape(b, v * p, width).to(text.dtype), text], dim=1)
-        layout = prefix_layout(image_masks, tokens, token_masks, cfg.vision.grid, instruction_mask)
         positions = prefix_position_ids(image_masks, token_masks, p)
         buckets = self.buckets if self._compressor.pads_to_buckets else None
         padded = replace(layout, buckets=buckets)  # the prefix and every shortened one padded to a bucket
@@ -410,7 +419,8 @@ class Pi0(CompressorHost, nn.Module):
                 images, image_masks, tokens, token_masks, instruction_mask, drop_masked_slots
             )
         unknown = instruction_mask is None and getattr(self._compressor, "needs_instruction_roles", False)
-        if unknown and bool(full_layout.count(Role.INSTRUCTION).eq(0).any()):
+        if unknown and 0 in (full_layout.host.count(Role.INSTRUCTION) if full_layout.host is not None
+                             else full_layout.count(Role.INSTRUCTION).tolist()):
             raise ValueError(
                 f"method {self._compressor.name!r} reads the task text, but some prompt has no instruction "
                 "tokens: pass instruction_mask (B, L) bool, True on the task-text tokens"
@@ -420,7 +430,7 @@ class Pi0(CompressorHost, nn.Module):
                 state, self._compressor, need_hidden=need_hidden, layer_stats=timing if self.profile_layers else None
             )
         stats = self._compressor.stats
-        stats.timings_ms.update(timing.timings_ms)
+        stats.take_timings(timing)  # CUDA events stay pending: no wait inside the forward
         self.last_stats = stats
         suffix_start = full_layout.valid.sum(dim=1)
         return PrefixCache(kv, suffix_start, out.layout, full_layout, img, out.hidden if need_hidden else None)
@@ -633,12 +643,17 @@ def euler_sample(velocity: Any, noise: Tensor, num_steps: int, float64_grid: boo
             t64 = torch.tensor(1.0 + k * step, dtype=torch.float32, device=noise.device)
             x = x + step * velocity(x, t64.expand(noise.shape[0]))
         return x
-    dt = torch.tensor(-1.0 / num_steps, dtype=torch.float32, device=noise.device)
-    t = torch.tensor(1.0, dtype=torch.float32, device=noise.device)
+    # The times are openpi's float32 accumulation, computed on the host (numpy float32 rounds
+    # as torch's does): the loop condition then reads nothing from the device.
+    dt32 = np.float32(-1.0 / num_steps)
+    times, t32 = [], np.float32(1.0)
+    while t32 >= -dt32 / np.float32(2):
+        times.append(float(t32))
+        t32 = np.float32(t32 + dt32)
+    dt = torch.full((), float(dt32), dtype=torch.float32, device=noise.device)
     x = noise
     b = noise.shape[0]
-    while t >= -dt / 2:
-        x = x + dt * velocity(x, t.expand(b))
-        t = t + dt
+    for t in times:  # a fill on the device per step, as t + dt was: no copy, no read
+        x = x + dt * velocity(x, torch.full((), t, dtype=torch.float32, device=noise.device).expand(b))
     return x
 

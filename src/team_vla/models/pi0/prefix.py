@@ -53,8 +53,10 @@ def prefix_layout(
     token_masks: Tensor,
     grid: int,
     instruction_mask: Tensor | None = None,
+    device: torch.device | str | None = None,
 ) -> TokenLayout:
-    """Layout of the full (undropped) prefix: (B, V * grid^2 + L)."""
+    """Layout of the full (undropped) prefix: (B, V * grid^2 + L), built from the masks and ids
+    as host lists (free for the processor's host tensors) on ``device`` (default: the ids')."""
     p = grid * grid
     rows: list[list[Segment]] = []
     ims = image_masks.tolist()
@@ -73,7 +75,7 @@ def prefix_layout(
         for role in text_roles(toks[b], tms[b], ins[b] if ins is not None else None):
             segs.append(Segment(role, 1))
         rows.append(segs)
-    return TokenLayout.from_segments(rows, grid, device=tokens.device)
+    return TokenLayout.from_segments(rows, grid, device=tokens.device if device is None else device)
 
 
 def prefix_position_ids(image_masks: Tensor, token_masks: Tensor, patches: int) -> Tensor:

@@ -312,7 +312,7 @@ class SmolVLA(CompressorHost, nn.Module):
                                      layer_stats=timing if self.profile_layers else None)
             cross = self.expert.cross_kv(kv)
         stats = self._compressor.stats
-        stats.timings_ms.update(timing.timings_ms)
+        stats.take_timings(timing)  # CUDA events stay pending: no wait inside the forward
         self.last_stats = stats
         return SmolPrefixCache(kv, cross, full_layout.valid.sum(dim=1), out.layout, full_layout, img,
                                out.hidden if need_hidden else None)

@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from team_vla.models.openvla_oft.image import TOWER_NORMS, TowerNorm
+from team_vla.models.prismatic.image import TOWER_NORMS, TowerNorm
 
 FILE_NAME = "preprocessor_config.json"
 _TOL = 1e-6

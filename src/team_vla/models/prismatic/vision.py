@@ -18,7 +18,7 @@ import torch
 from timm.layers import LayerScale
 from torch import Tensor, nn
 
-from team_vla.models.openvla_oft.config import OFTConfig
+from team_vla.models.prismatic.config import OFTConfig
 
 __all__ = ["ScaleFactor", "build_tower", "tower_features", "FusedVisionBackbone", "UNUSED_TOWER_PARTS"]
 

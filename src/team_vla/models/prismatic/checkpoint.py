@@ -22,7 +22,7 @@ import torch
 from safetensors import safe_open
 from torch import Tensor, nn
 
-from team_vla.models.openvla_oft.config import OFTConfig
+from team_vla.models.prismatic.config import OFTConfig
 
 __all__ = [
     "CheckpointFiles",

@@ -41,7 +41,7 @@ from torch.nn import functional as F
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState
 from team_vla.compress.loop import WhenReplaced, before_mlp, layer_lengths, run_layers
-from team_vla.models.openvla_oft.config import LlamaTextConfig
+from team_vla.models.prismatic.config import LlamaTextConfig
 
 __all__ = [
     "RMSNorm",

@@ -20,7 +20,6 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
-import simplejpeg
 import torch
 from PIL import Image
 
@@ -100,6 +99,21 @@ def rotate_180(frame: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(frame[::-1, ::-1])
 
 
+def _simplejpeg() -> Any:
+    """simplejpeg, imported at the first round trip: the only decoder here with libjpeg's fast
+    integer IDCT (Pillow, OpenCV and torchvision decode with the accurate one: other pixels),
+    so there is no exact fallback; everything else runs without it."""
+    try:
+        import simplejpeg
+    except ImportError as e:
+        raise ImportError(
+            "the LIBERO JPEG round trip (TensorFlow's bytes decoded with libjpeg's fast integer IDCT) needs "
+            "simplejpeg, which is not installed: pip install 'team-vla[jpeg]' (on a machine without a registry, "
+            "carry its wheel: benchmarks/gpu_window.sh installs .whl/simplejpeg-*.whl, docs/gpu.md)"
+        ) from e
+    return simplejpeg
+
+
 def jpeg_roundtrip(frame: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray:
     """Encode as JPEG and decode again, as ``tf.image.encode_jpeg`` + ``tf.io.decode_image`` do.
 
@@ -112,7 +126,7 @@ def jpeg_roundtrip(frame: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray
         raise ValueError(f"quality must be an int in [1, 100], got {quality!r}")
     buffer = io.BytesIO()
     Image.fromarray(frame).save(buffer, format="JPEG", quality=int(quality), subsampling=2)
-    decoded = simplejpeg.decode_jpeg(buffer.getvalue(), colorspace="RGB", fastdct=True, fastupsample=False)
+    decoded = _simplejpeg().decode_jpeg(buffer.getvalue(), colorspace="RGB", fastdct=True, fastupsample=False)
     return np.ascontiguousarray(decoded)
 
 

@@ -34,7 +34,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 import torch
 
-from .image import (
+from team_vla.models.prismatic.image import (
     IMAGE_SIZE,
     TOWER_NORMS,
     TowerNorm,
@@ -44,8 +44,8 @@ from .image import (
     official_server_frame,
     processor_frame,
 )
-from .preprocessor_config import FILE_NAME as PREPROCESSOR_CONFIG
-from .preprocessor_config import read_tower_norms
+from team_vla.models.prismatic.preprocessor_config import FILE_NAME as PREPROCESSOR_CONFIG
+from team_vla.models.prismatic.preprocessor_config import read_tower_norms
 
 __all__ = [
     "PROMPT_PREFIX",
