@@ -23,6 +23,7 @@ The maths as LeRobot 0.6.1 runs it (``smolvlm_with_expert.py``, ``smolvla.md`` s
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Callable
 
 import torch
 from torch import Tensor, nn
@@ -140,11 +141,18 @@ def prefix_mask(layout: TokenLayout, bias: Tensor | None, dtype: torch.dtype) ->
     return additive.masked_fill_(~sees, torch.finfo(dtype).min)
 
 
+#: a hook-free run of prefix layers on plain tensors: (hidden, cos, sin, mask) -> (hidden,
+#: per-layer (key, value)); the prefix's last layer computes its K/V only
+SpanFunction = Callable[[Tensor, Tensor, Tensor, Tensor], "tuple[Tensor, tuple[tuple[Tensor, Tensor], ...]]"]
+
+
 class PrefixLlama(nn.Module):
     """SmolVLM2's ``text_model``: embeddings, the kept layers, final norm (LeRobot's names)."""
 
+    #: every prefix layer's K/V leave the prefix (the action expert reads them)
     keeps_kv = True
-    span_runner = None  # no compiled runs of layers (eager only)
+    #: set by ``team_vla.compile``: ``(start, end, batch, width, keep_kv) -> graph | None``
+    span_runner: Callable[[int, int, int, int, bool], "SpanFunction | None"] | None = None
 
     def __init__(self, cfg: DecoderConfig, num_layers: int, rope_theta: float) -> None:
         super().__init__()
@@ -195,10 +203,65 @@ class PrefixLlama(nn.Module):
             x = x + layer.mlp(layer.post_attention_layernorm(x))
             return replace(state, hidden=x), probs, False
 
-        state = run_layers(state, compressor, len(self.layers), step, layer_stats, "prefix")
+        runner = self.span_runner
+
+        def span(start: int, end: int, state: SequenceState) -> SequenceState | None:
+            """Layers start..end-1 through the compiled model's graph, or None (eager)."""
+            assert runner is not None
+            graph = None if need_hidden else runner(start, end, state.hidden.shape[0], state.hidden.shape[1], True)
+            if graph is None:
+                return None
+            cos, sin = rope(state.position_ids)
+            bias = state.attention_bias
+            hidden, kvs = graph(state.hidden, cos, sin, masks(state.layout, bias))
+            lengths = layer_lengths(state.layout)
+            for i, (k, v) in zip(range(start, end), kvs):  # no hook inside: every layer sees the same lengths
+                compressor.stats.append_layer("seq_len_per_layer", lengths)
+                compressor.stats.append_layer("kv_len_per_layer", lengths)
+                compressor.stats.append_layer("mlp_len_per_layer", [0] * state.layout.batch_size if i == last else lengths)
+                kv.append(PrefixKV(k, v, valid(state.layout), bias))
+            return replace(state, hidden=hidden)
+
+        state = run_layers(state, compressor, len(self.layers), step, layer_stats, "prefix",
+                           span if runner is not None else None)
         if need_hidden:
             state = replace(state, hidden=self.norm(state.hidden))
         return state, kv
+
+    def span_example(self, width: int, batch: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Inputs of :meth:`span_function` at ``width`` (zeros, positions 0..width-1, the last
+        token the state): what ``model.warmup`` compiles each run at."""
+        cfg, weight = self.cfg, self.embed_tokens.weight
+        hidden = torch.zeros(batch, width, cfg.width, dtype=weight.dtype, device=weight.device)
+        positions = torch.arange(width, device=weight.device).expand(batch, width)
+        cos, sin = rope_cos_sin(positions, cfg.head_dim, self.rope_theta, weight.dtype)
+        roles = torch.full((batch, width), int(Role.INSTRUCTION), dtype=torch.long, device=weight.device)
+        roles[:, -1] = int(Role.PROPRIO)
+        state_key = roles == int(Role.PROPRIO)
+        mask = ~(state_key[:, None, :] & ~state_key[:, :, None])
+        return hidden, cos, sin, mask[:, None]
+
+    def span_function(self, start: int, end: int, keep_kv: bool = True) -> SpanFunction:
+        """Layers ``start..end-1`` on plain tensors, what a compiled forward traces as one graph;
+        the prefix's last layer computes its K/V only (as the eager loop). ``keep_kv`` is the
+        common signature's: the prefix always keeps them."""
+        layers = list(self.layers[start:end])
+        last = len(self.layers) - 1
+
+        def run(hidden: Tensor, cos: Tensor, sin: Tensor, mask: Tensor) -> tuple[Tensor, tuple[tuple[Tensor, Tensor], ...]]:
+            kvs: list[tuple[Tensor, Tensor]] = []
+            for i, layer in zip(range(start, end), layers):
+                h = layer.input_layernorm(hidden)
+                k, v = layer.self_attn.kv(h, cos, sin)
+                kvs.append((k, v))
+                if i == last:
+                    break
+                out, _ = attend(layer.self_attn.queries(h, cos, sin), k, v, mask)
+                hidden = hidden + layer.self_attn.output(out)
+                hidden = hidden + layer.mlp(layer.post_attention_layernorm(hidden))
+            return hidden, tuple(kvs)
+
+        return run
 
 
 def _checked_kv(compressor: Compressor, out: tuple[Tensor, ...], k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
@@ -270,13 +333,18 @@ class ExpertLlama(nn.Module):
         local = torch.arange(n, device=x.device).expand(b, n)
         cos0, sin0 = rope_cos_sin(local, cfg.head_dim, self.rope_theta, dtype)
         causal = torch.ones(n, n, dtype=torch.bool, device=x.device).tril()[None]
-        masks: dict[tuple[int, int, bool], Tensor] = {}
-        for i, (layer, pkv, ckv) in enumerate(zip(self.layers, prefix, cross)):
+        # layers whose prefix keys are the same tensors share their masks; compared by
+        # identity, not id() (a compiled step would guard on the ids and recompile every call)
+        seen: tuple[Tensor, Tensor | None] | None = None
+        masks: dict[bool, Tensor] = {}
+        for layer, pkv, ckv in zip(self.layers, prefix, cross):
             attn = layer.self_attn
             h = layer.input_layernorm(x)
-            key = (id(pkv.valid), id(pkv.bias), ckv is None)
+            if seen is None or pkv.valid is not seen[0] or pkv.bias is not seen[1]:
+                masks, seen = {}, (pkv.valid, pkv.bias)
+            key = ckv is None
             if key not in masks:
-                masks[key] = _key_bias_mask(pkv.valid, pkv.bias, n, causal if ckv is None else None, dtype)
+                masks[key] = _key_bias_mask(pkv.valid, pkv.bias, n, causal if key else None, dtype)
             if ckv is None:
                 q = attn.queries(h, cos, sin)
                 k, v = attn.kv(h, cos, sin)

@@ -158,6 +158,11 @@ class SmolVLA(CompressorHost, nn.Module):
         return self.model.vlm_with_expert.lm_expert
 
     @property
+    def graph_backbone(self) -> PrefixLlama:
+        """The layer stack ``team_vla.compile`` compiles runs of (``span_function``)."""
+        return self.prefix_lm
+
+    @property
     def num_backbone_layers(self) -> int:
         return self.config.num_vlm_layers
 
@@ -243,10 +248,14 @@ class SmolVLA(CompressorHost, nn.Module):
         valid = image_masks.reshape(-1).to(torch.bool)
         out = torch.zeros(b * v, self.config.tokens_per_camera, self.config.text.width, dtype=self.dtype, device=self.device)
         if bool(valid.all()):
-            out = self.connector(self.vision(flat.to(self.dtype)))
+            out = self.run_graph("vision", self.image_tokens, flat.to(self.dtype))
         elif bool(valid.any()):
-            out[valid] = self.connector(self.vision(flat[valid].to(self.dtype)))
+            out[valid] = self.run_graph("vision", self.image_tokens, flat[valid].to(self.dtype))
         return out.reshape(b, v, self.config.tokens_per_camera, -1)
+
+    def image_tokens(self, images: Tensor) -> Tensor:
+        """(N, 3, S, S) -> (N, 64, width): the tower and the connector (one compiled graph)."""
+        return self.connector(self.vision(images))
 
     def _check_inputs(self, images: Tensor, image_masks: Tensor, tokens: Tensor, token_masks: Tensor, state: Tensor) -> None:
         cfg = self.config
@@ -364,7 +373,8 @@ class SmolVLA(CompressorHost, nn.Module):
         cache = self.run_prefix(images, image_masks, tokens, token_masks, state, instruction_mask)
         noise = noise.to(self.device, torch.float32, copy=True)
         with Timer(self.last_stats, "expert", self.device):
-            return euler_sample(lambda x, t: self.denoise_step(cache, x, t), noise, steps, float64_grid=True)
+            return euler_sample(lambda x, t: self.run_graph("denoise", self.denoise_step, cache, x, t), noise, steps,
+                                float64_grid=True)
 
     def forward_tokens(self, **inputs: Any) -> Tensor:
         """:meth:`sample_actions` under the common low-level entry name."""
