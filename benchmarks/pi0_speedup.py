@@ -12,6 +12,11 @@ and the method's own time. Peers (FastV, ToMe) come from ``team_vla.methods`` wh
     python benchmarks/pi0_speedup.py --json results/pi0_speedup.json        # full pi0, bf16
     python benchmarks/pi0_speedup.py --dtype float32 --depth 6 --vision-depth 9   # full width, a third of the layers
     python benchmarks/pi0_speedup.py --config tiny --repeats 2               # smoke run
+    python benchmarks/pi0_speedup.py --towers tome:r=10,-1                   # + TEAM / FastV with ToMe in SigLIP
+
+``--towers SPEC`` (docs/towers.md) adds the drop, TEAM (paper budget, libero_spatial) and FastV
+again with that tower method in SigLIP (``<config>+towers``); SigLIP's FLOPs are priced at its
+merged lengths.
 
 ``--depth`` / ``--vision-depth`` keep every width and shrink only the layer counts (both Gemmas
 share the depth: the expert reads the prefix K/V layer by layer); on a CPU without native
@@ -73,8 +78,8 @@ def peer_specs(depth: int) -> dict[str, Any]:
     return out
 
 
-def configs(model: Pi0) -> dict[str, tuple[Any, bool]]:
-    """name -> (method, drop_masked_slots)."""
+def configs(model: Pi0, towers: Any = None) -> dict[str, tuple[Any, bool, Any]]:
+    """name -> (method, drop_masked_slots, tower spec or None)."""
     out: dict[str, tuple[Any, bool]] = {"openpi_layout": (None, False), "drop": (None, True)}
     # Random weights give random anchors: the paper's average budget (196 visual tokens after
     # stage 1, M = 80) is reproduced exactly with context sampling alone (as team_speedup.py).
@@ -85,14 +90,16 @@ def configs(model: Pi0) -> dict[str, tuple[Any, bool]]:
     out["team_libero_spatial"] = (model.team_preset("libero_spatial"), True)
     for name, spec in peer_specs(model.num_backbone_layers).items():
         out[name] = (spec, True)
-    return out
+    with_towers = {f"{k}+towers": (m, d, towers) for k, (m, d) in out.items()
+                   if towers is not None and k in ("drop", "team_paper_budget_196_M80", "team_libero_spatial", "fastv")}
+    return {**{k: (m, d, None) for k, (m, d) in out.items()}, **with_towers}
 
 
 def analytic_flops(model: Pi0, seq: list[int], keys: list[int], mlp: list[int], views: int) -> dict[str, float]:
     """The library's pi0 FLOPs model (:mod:`team_vla.flops.pi0`: SigLIP on ``views``
     images, the prefix at the positions computed, its last layer K/V only, 10 expert steps over
     each layer's keys)."""
-    f = pi0_analytic_flops(model.config, views, seq, keys, mlp)
+    f = pi0_analytic_flops(model.config, views, seq, keys, mlp, towers=model.tower_method)
     return {"siglip": f.vision + f.projector, "prefix": f.backbone, "expert_10_steps": f.head, "total": f.total}
 
 
@@ -124,7 +131,12 @@ def main() -> None:
     parser.add_argument("--depth", type=int, default=None, help="Gemma layers (VLM and expert); default the config's")
     parser.add_argument("--vision-depth", type=int, default=None, help="SigLIP layers; default the config's")
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:N]: the model is built there (meta, then filled)")
+    parser.add_argument("--towers", default=None, metavar="SPEC",
+                        help="also run drop, TEAM and FastV with this tower method, e.g. tome:r=10,-1 (docs/towers.md)")
     args = parser.parse_args()
+    from team_vla.cli.towers_arg import parse_towers
+
+    towers = parse_towers(args.towers) if args.towers else None
     cfg = {"full": Pi0Config.pi0(), "pi05": Pi0Config.pi05(), "tiny": Pi0Config.tiny()}[args.config]
     cfg = shrink_depth(cfg, args.depth, args.vision_depth)
     dtype = torch.bfloat16 if args.dtype == "bfloat16" else torch.float32
@@ -135,14 +147,14 @@ def main() -> None:
     n_params = sum(p.numel() for p in model.parameters())
     print(f"built {args.config} pi0 ({n_params / 1e9:.3f} B unique parameters, {args.dtype}) in {time.perf_counter() - t0:.1f} s")
     x = make_inputs(cfg)
-    names = configs(model)
+    names = configs(model, towers)
     samples: dict[str, dict[str, list[float]]] = {n: {"prefix": [], "total": []} for n in names}
     info: dict[str, dict[str, Any]] = {}
     load: list[dict[str, Any]] = []
     for rnd in range(args.repeats + 1):  # round 0 warms up
         load.append({"round": rnd, "loadavg_1m_before": os.getloadavg()[0], "time": time.strftime("%H:%M:%S")})
-        for name, (method, drop) in names.items():
-            compress(model, method)
+        for name, (method, drop, tower_spec) in names.items():
+            compress(model, method, towers=tower_spec)
             model.config = cfg.with_(drop_masked_slots=drop)
             with torch.inference_mode():
                 t_total = timer.time_ms(lambda: model.sample_actions(**x)) / 1e3
@@ -163,6 +175,8 @@ def main() -> None:
                     "flops": analytic_flops(model, lens, lens, mlp, views),
                     "method_ms": {k: v for k, v in stats.timings_ms.items() if k in ("stage1", "stage2") or k.startswith(("fastv", "tome"))},
                     "method": type(model.compressor).__name__,
+                    "towers": None if tower_spec is None else {"spec": [tower_spec[0], tower_spec[1]],
+                                                               "siglip_tokens_per_layer": model.tower_lengths()["siglip"]},
                 }
                 continue
             samples[name]["prefix"].append(t_prefix)
@@ -204,6 +218,7 @@ def main() -> None:
                            "device": str(device), "timer": timer.kind,
                            "depth": cfg.vlm.depth, "vision_depth": cfg.vision.num_hidden_layers,
                            "repeats": args.repeats, "params": n_params, "results": rows, "load": load,
+                           "towers": args.towers,
                            "environment": environment()})
 
 

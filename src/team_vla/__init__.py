@@ -9,12 +9,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from team_vla.compress import TeamCompressor, compress, compressed
+from team_vla.compress import TeamCompressor, compress, compress_towers, compressed
 from team_vla.config import TeamConfig
 
 __version__ = "0.1.0"
 
-__all__ = ["TeamConfig", "TeamCompressor", "compile", "compress", "compressed", "OpenVLA", "OpenVLAConfig", "OpenVLAOFT", "Pi0", "SmolVLA", "SmolVLAConfig", "methods", "__version__"]
+__all__ = ["TeamConfig", "TeamCompressor", "compile", "compress", "compress_towers", "compressed", "OpenVLA", "OpenVLAConfig", "OpenVLAOFT", "Pi0", "SmolVLA", "SmolVLAConfig", "methods", "__version__"]
 
 
 def __getattr__(name: str) -> Any:

@@ -68,6 +68,24 @@ def seven_b_flops(specs: dict[str, Any], model: Any, plan: ModelPlan,
                                "the 7B); the token columns and Figure 5 come from the same traces")
 
 
+def tower_tokens(model: Any, spec: Any) -> dict[str, list[int]] | None:
+    """Per tower, the tokens each block's attention runs on under the spec's tower method
+    (one image; None without one)."""
+    from team_vla.bench.harness import split_spec
+    from team_vla.compress.towers import make_tower_method
+
+    _, towers = split_spec(spec)
+    if towers is None:
+        return None
+    vis = model.tower_module()
+    previous = vis.tower_method
+    vis.tower_method = make_tower_method(towers)
+    try:
+        return {name: [a for a, _ in blocks] for name, blocks in vis.tower_lengths().items()}
+    finally:
+        vis.tower_method = previous
+
+
 def run_bench(
     *,
     config: str = "full",
@@ -81,8 +99,12 @@ def run_bench(
     truncate_layers: int | None = None,
     timer: Any | None = None,
     log: Callable[[str], None] | None = None,
+    towers: Any = None,
+    configs: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Measure everything; the JSON-ready result."""
+    """Measure everything; the JSON-ready result. ``towers`` (``(name, {options})``): each
+    configuration also with that tower method (docs/towers.md); ``configs``: only these
+    configuration names (the full model always runs: it is the baseline)."""
     import torch
 
     from team_vla.bench import harness
@@ -92,7 +114,7 @@ def run_bench(
     plan = plan_model(config, device, dtype, native_bf16=native, truncate_layers=truncate_layers, **kwargs)
     if log:
         log(f"model: {plan.label} ({plan.reason})")
-    specs = harness.select_specs(methods)
+    specs = harness.keep_configs(harness.select_specs(methods, towers), configs)
     t0 = time.perf_counter()
     model = harness.build_model(plan)
     depth = model.config.text.num_hidden_layers
@@ -114,14 +136,16 @@ def run_bench(
         own = statistics.median(s.own)
         rows.append({
             "config": name,
-            "method": "none" if spec is None else ("team" if name.startswith(("paper_budget", "preset")) else
-                                                   name.rsplit("_", 1)[0]),
+            "method": "none" if harness.split_spec(spec)[0] is None else (
+                "team" if name.startswith(("paper_budget", "preset")) else name.split("+")[0].rsplit("_", 1)[0]),
+            "towers": tower_tokens(model, spec),
             "options": None if spec is None else spec.to_dict(),
             "predict_action_ms": {"median": statistics.median(s.total), "p90": harness.p90(s.total), "samples": s.total},
             "backbone_ms": {"median": statistics.median(s.backbone), "samples": s.backbone},
             "speedup_predict_action": harness.paired_ratio(full.total, s.total),
             "speedup_backbone": harness.paired_ratio(full.backbone, s.backbone),
             "flops_percent_7b": flops[name],
+            "ideal_speedup_7b": 100 / flops[name],
             "own_ms": {"median": own, "samples": s.own},
             "own_percent_of_full_forward": 100 * own / full_median,
             "visual_tokens_per_layer": _visual_per_layer(token_traces[name]),
@@ -149,6 +173,12 @@ def markdown(result: dict[str, Any], command: str) -> str:
          f"{r['own_ms']['median']:.1f} ({r['own_percent_of_full_forward']:.2f} %)")
         for r in result["rows"]
     ]
+    towered = [r for r in result["rows"] if r.get("towers")]
+    if towered or any("+" in r["config"] for r in result["rows"]):
+        header = (*header[:4], "ideal speed-up @7B", *header[4:], "tower tokens per block (attention)")
+        rows = [(*row[:4], f"{r.get('ideal_speedup_7b', 100 / r['flops_percent_7b']):.2f}x", *row[4:],
+                 "; ".join(f"{k}: {harness.run_lengths(v)}" for k, v in (r.get("towers") or {}).items()) or "stock")
+                for row, r in zip(rows, result["rows"])]
     lines = [
         "# team-vla bench", "", f"command: `{command}`", "",
         f"- model: {env['model']} ({env['model_reason']}); random weights, batch 1; built in {result['build_s']:.0f} s",

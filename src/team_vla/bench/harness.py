@@ -28,6 +28,32 @@ UNNORM = "libero_spatial_no_noops"
 PEERS = ("random", "uniform", "fastv", "sparsevlm", "efficientvla", "tome")
 
 
+@dataclass(frozen=True)
+class WithTowers:
+    """A configuration with a tower method (docs/towers.md): the language-side spec (an
+    options object or None) and the tower spec (``(name, {options})``)."""
+
+    language: Any
+    towers: Any
+
+    def to_dict(self) -> dict[str, Any]:
+        name, options = self.towers
+        return {"language": None if self.language is None else self.language.to_dict(),
+                "towers": {"method": name, **{k: list(v) if isinstance(v, tuple) else v for k, v in options.items()}}}
+
+
+def split_spec(spec: Any) -> tuple[Any, Any]:
+    """(language-side spec, tower spec or None)."""
+    return (spec.language, spec.towers) if isinstance(spec, WithTowers) else (spec, None)
+
+
+def tower_label(towers: Any) -> str:
+    """``("tome", {"r": 14})`` -> ``"tome_r14"`` (a configuration name's suffix)."""
+    name, options = towers
+    parts = [name] + [f"{k}{'_'.join(str(x) for x in v) if isinstance(v, (tuple, list)) else v}" for k, v in options.items()]
+    return "_".join(parts)
+
+
 def make_inputs(seed: int) -> tuple[list[np.ndarray], np.ndarray]:
     """Two smooth synthetic 256 x 256 frames (JPEG and resize see image-like content) and a state."""
     rng = np.random.default_rng(seed)
@@ -56,7 +82,12 @@ def fit_specs(specs: dict[str, Any], depth: int) -> dict[str, Any]:
     """Every configuration moved to a backbone of ``depth`` layers (same relative depth)."""
     from team_vla.eval.policy import fit_to_depth
 
-    return {k: (fit_to_depth(v, depth) if v is not None else None) for k, v in specs.items()}
+    def fit(v: Any) -> Any:
+        if isinstance(v, WithTowers):
+            return WithTowers(fit(v.language), v.towers)
+        return fit_to_depth(v, depth) if v is not None else None
+
+    return {k: fit(v) for k, v in specs.items()}
 
 
 def build_model(plan: ModelPlan, seed: int = 0) -> Any:
@@ -125,7 +156,8 @@ def run_once(
     """Attach ``spec`` (None: the full model), run one ``predict_action``; (ms, stats)."""
     from team_vla import compress
 
-    compress(model, spec)
+    language, towers = split_spec(spec)
+    compress(model, language, towers=towers)
     timer = timer or make_timer(model.device)
     ms = timer.time_ms(lambda: model.predict_action(frames, instruction, proprio, unnorm_key=UNNORM))
     return ms, model.last_stats
@@ -136,9 +168,19 @@ def instruction_tokens(model: Any, instruction: str = INSTRUCTION) -> int:
 
 
 def method_flops(model: Any, spec: Any, stats: Any, n_instr: int) -> float:
-    """Total FLOPs of a traced forward priced at ``model``'s shape; TEAM's own matmuls added."""
-    flops = trace_flops(model, stats.seq_len_per_layer, kv_len_per_layer=stats.kv_len_per_layer,
-                        mlp_len_per_layer=stats.mlp_len_per_layer)
+    """Total FLOPs of a traced forward priced at ``model``'s shape; TEAM's own matmuls added;
+    the towers at the lengths of the spec's tower method (attached to ``model`` meanwhile)."""
+    from team_vla.compress.towers import compress_towers
+
+    spec, towers = split_spec(spec)
+    previous = getattr(model, "tower_method", None)
+    compress_towers(model, towers)
+    try:
+        flops = trace_flops(model, stats.seq_len_per_layer, kv_len_per_layer=stats.kv_len_per_layer,
+                            mlp_len_per_layer=stats.mlp_len_per_layer)
+    finally:
+        if hasattr(model, "tower_method"):
+            model.tower_method = previous
     if isinstance(spec, TeamConfig):
         kept = sum(stats.visual_after_stage1[0]) if stats.visual_after_stage1 else stats.visual_in[0]
         flops.method = team_method_flops(
@@ -220,9 +262,11 @@ def run_lengths(values: Sequence[int]) -> str:
     return " ".join(f"{v}x{n}" for v, n in out)
 
 
-def select_specs(methods: Sequence[str] | None) -> dict[str, Any]:
+def select_specs(methods: Sequence[str] | None, towers: Any = None) -> dict[str, Any]:
     """``{"full": None, name: options}`` for ``methods`` ('team' = the paper budget and the
-    four presets; a peer = its published default); None or empty = everything."""
+    four presets; a peer = its published default); None or empty = everything. ``towers``
+    (``(name, {options})``): every configuration also with that tower method, as
+    ``<config>+<tower label>`` right after it."""
     from team_vla.compress.api import make_options, registry
 
     known = ("team", *PEERS)
@@ -237,7 +281,26 @@ def select_specs(methods: Sequence[str] | None) -> dict[str, Any]:
     for m in PEERS:
         if m in wanted:
             specs[f"{m}_default"] = make_options(m)
-    return specs
+    if towers is None:
+        return specs
+    from team_vla.compress.towers import make_tower_method
+
+    make_tower_method(towers)  # a bad name or option fails here
+    paired: dict[str, Any] = {}
+    for name, spec in specs.items():
+        paired[name] = spec
+        paired[f"{name}+{tower_label(towers)}"] = WithTowers(spec, towers)
+    return paired
+
+
+def keep_configs(specs: dict[str, Any], configs: Sequence[str] | None) -> dict[str, Any]:
+    """Only the named configurations (and the full model, the baseline); a bad name is a ValueError."""
+    if not configs:
+        return specs
+    bad = [c for c in configs if c not in specs]
+    if bad:
+        raise ValueError(f"--configs: unknown configuration {bad[0]!r}; expected names from {', '.join(specs)}")
+    return {k: v for k, v in specs.items() if k == "full" or k in configs}
 
 
 def run_environment(plan: ModelPlan, timer: Any, native: bool) -> dict[str, Any]:

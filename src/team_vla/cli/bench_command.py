@@ -31,6 +31,11 @@ def register(sub: Any) -> None:
                    help="time the 7B width with only N decoder layers (labelled [TRUNCATED]; saves time)")
     p.add_argument("--model", default="oft", help="oft (default) or openvla (the original OpenVLA: prefill and "
                    "decode timed apart; float32 at the 7B width with --fallback-layers layers, default 4)")
+    p.add_argument("--towers", default=None, metavar="SPEC",
+                   help="also run every configuration with this tower method (docs/towers.md): NAME or "
+                   "NAME:KEY=VALUE[:KEY=VALUE...], e.g. tome:r=14 or tome:r=10,-1 (ToMe's (r, inflection))")
+    p.add_argument("--configs", default=None, metavar="NAMES",
+                   help="comma list: only these configurations of --methods / --towers (the full model always runs)")
     p.add_argument("--out", required=True, help="folder for bench.md, bench.json and the Figure 5 PNG "
                    "(with --compile: compile_bench.md, compile_bench.json)")
     from team_vla.cli.common import add_compile_argument
@@ -54,7 +59,9 @@ def command_line(args: argparse.Namespace) -> str:
     if getattr(args, "model", "oft") != "oft":
         parts[2:2] = ["--model", args.model]
     repeats = None if getattr(args, "compile", None) else args.repeats  # --compile times --queries instead
-    for flag, value in (("--methods", args.methods), ("--dtype", args.dtype), ("--repeats", repeats),
+    for flag, value in (("--methods", args.methods), ("--towers", getattr(args, "towers", None)),
+                        ("--configs", getattr(args, "configs", None)),
+                        ("--dtype", args.dtype), ("--repeats", repeats),
                         ("--warmup", args.warmup), ("--fallback-layers", args.fallback_layers),
                         ("--truncate-layers", args.truncate_layers), ("--compile", getattr(args, "compile", None)),
                         ("--queries", getattr(args, "queries", None)), ("--frames", getattr(args, "frames", None)),
@@ -153,17 +160,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 raise ValueError(f"{flag} applies with --compile")
     elif model != "oft":
         raise ValueError(f"--compile applies to --model oft (got --model {model})")
+    for flag in ("towers", "configs"):
+        if getattr(args, flag, None) and (model != "oft" or compile_mode is not None):
+            raise ValueError(f"--{flag} applies to the eager --model oft bench (pi0: benchmarks/pi0_speedup.py --towers)")
     if model == "openvla":
         return bench_openvla(args, methods)
     if compile_mode is not None:
         return bench_compiled(args, methods)
     from team_vla.bench.harness import select_specs
+    from team_vla.cli.towers_arg import parse_towers
 
-    select_specs(methods)  # bad names fail before the model is built
+    from team_vla.bench.harness import keep_configs
+
+    towers = parse_towers(args.towers) if getattr(args, "towers", None) else None
+    configs = [c.strip() for c in args.configs.split(",") if c.strip()] if getattr(args, "configs", None) else None
+    keep_configs(select_specs(methods, towers), configs)  # bad names fail before the model is built
     out = out_dir(args.out)
     result = run_bench(config=args.config, device=args.device, dtype=args.dtype, methods=methods, repeats=args.repeats,
                        warmup=args.warmup, fallback_layers=args.fallback_layers,
-                       truncate_layers=args.truncate_layers, log=log)
+                       truncate_layers=args.truncate_layers, log=log, towers=towers, configs=configs)
     files = write_bench(result, out, command_line(args))
     print(Path(files["markdown"]).read_text(), end="")
     print("wrote " + ", ".join(files.values()), file=sys.stderr)

@@ -4,6 +4,7 @@ from team_vla.compress.api import compress, compressed, make_compressor
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState
 from team_vla.compress.layout import Role, Segment, TokenLayout
 from team_vla.compress.team import TeamCompressor
+from team_vla.compress.towers import TowerMethod, compress_towers
 
 __all__ = [
     "compress",
@@ -16,4 +17,6 @@ __all__ = [
     "Segment",
     "TokenLayout",
     "TeamCompressor",
+    "TowerMethod",
+    "compress_towers",
 ]

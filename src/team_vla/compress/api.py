@@ -16,6 +16,7 @@ from typing import Any, Callable, Iterator, Protocol, Union
 
 from team_vla.compress.base import Compressor
 from team_vla.compress.team import TeamCompressor
+from team_vla.compress.towers import TowerSpec, compress_towers
 from team_vla.config import TeamConfig
 
 MethodSpec = Union[TeamConfig, str, Compressor, None, Any]
@@ -151,8 +152,14 @@ def backbone_depth(model: object) -> int:
     return depth
 
 
-def compress(model: Compressible, method: MethodSpec, **options: Any) -> Compressible:
+def compress(model: Compressible, method: MethodSpec, *, towers: TowerSpec = None, **options: Any) -> Compressible:
     """Attach a compression method to ``model`` (in place) and return the model.
+
+    ``towers``: the tower stage (docs/towers.md), e.g. ``("tome", {"r": 16})``: a method
+    merging tokens inside the vision towers, which composes with any language-side method.
+    ``None`` (the default) is the stock towers: one call sets both stages, so a call
+    without ``towers`` never inherits an earlier call's (``team_vla.compress_towers`` sets
+    the tower stage alone).
 
     ``method`` is a registered name (``"fastv"``, ``"tome"``, ``"team"``, ...; see
     ``team_vla.methods.available()``) with its options as keywords, a TEAM preset name
@@ -166,6 +173,7 @@ def compress(model: Compressible, method: MethodSpec, **options: Any) -> Compres
             method, options = model.team_preset(preset).replace(**options), {}
     compressor = make_compressor(method, **options)
     compressor.check_model(backbone_depth(model))
+    compress_towers(model, towers)  # checked against the towers before anything is attached
     compressor.reset()
     model.compressor = compressor
     return model
@@ -173,10 +181,14 @@ def compress(model: Compressible, method: MethodSpec, **options: Any) -> Compres
 
 @contextlib.contextmanager
 def compressed(model: Compressible, method: MethodSpec, **options: Any) -> Iterator[Compressible]:
-    """Context manager form of :func:`compress`; restores the previous method on exit."""
+    """Context manager form of :func:`compress`; restores the previous method (and tower
+    method) on exit."""
     previous = getattr(model, "compressor", None)
+    previous_towers = getattr(model, "tower_method", None)
     compress(model, method, **options)
     try:
         yield model
     finally:
         model.compressor = previous if previous is not None else Compressor()
+        if hasattr(model, "tower_method"):
+            model.tower_method = previous_towers

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from team_vla.flops.stages import StageFlops, count_flops, per_sample  # noqa: F401  (StageFlops, count_flops: public here too)
+from team_vla.flops.stages import StageFlops, count_flops, per_sample, vit_block_flops  # noqa: F401  (StageFlops, count_flops: public here too)
 
 
 @dataclass(frozen=True)
@@ -34,15 +34,19 @@ class TowerDims:
     patches: int
     patch_size: int
     in_chans: int = 3
+    #: per block, the (attention, MLP) token counts under a tower method (None: ``tokens``)
+    block_lengths: tuple[tuple[int, int], ...] | None = None
+    #: the tower method's own matmuls (its similarity products), one image
+    method: float = 0.0
 
 
 # ----------------------------------------------------------------------------- closed forms
 def vit_flops(t: TowerDims) -> float:
-    """Patch embedding + the blocks that run (attention + MLP), one image."""
+    """Patch embedding + the blocks that run (attention + MLP), one image; under a tower
+    method each block at its own lengths (the tower stage, docs/towers.md), plus its matching."""
     patch = 2.0 * t.patches * (t.in_chans * t.patch_size**2) * t.embed_dim
-    n, d = t.tokens, t.embed_dim
-    block = 2.0 * n * (4 * d * d + 2 * d * t.mlp_hidden) + 4.0 * n * n * d
-    return patch + t.blocks_run * block
+    lengths = t.block_lengths if t.block_lengths is not None else ((t.tokens, t.tokens),) * t.blocks_run
+    return patch + sum(vit_block_flops(a, m, t.embed_dim, t.mlp_hidden) for a, m in lengths) + t.method
 
 
 def llama_layer_flops(
@@ -88,19 +92,28 @@ def team_method_flops(
     return flops
 
 
-def tower_dims(tower: nn.Module, blocks_run: int) -> TowerDims:
-    """Read a timm ViT's dimensions (works on the meta device)."""
+def tower_dims(tower: nn.Module, blocks_run: int, method: Any = None) -> TowerDims:
+    """Read a timm ViT's dimensions (works on the meta device); ``method``: a tower method
+    (``team_vla.compress.towers.TowerMethod``) whose merged lengths the blocks run at."""
     embed = tower.patch_embed
     patch_size = int(embed.patch_size[0])
     patches = int(embed.num_patches)
     fc1 = tower.blocks[0].mlp.fc1
+    prefix = int(getattr(tower, "num_prefix_tokens", 0))
+    lengths, own = None, 0.0
+    if method is not None:
+        grid = tuple(int(g) for g in embed.grid_size)
+        lengths = tuple(method.lengths(blocks_run, prefix, grid))
+        own = method.matching_flops(blocks_run, prefix, grid, int(tower.blocks[0].attn.head_dim), int(tower.embed_dim))
     return TowerDims(
         embed_dim=int(tower.embed_dim),
         blocks_run=blocks_run,
         mlp_hidden=int(fc1.out_features),
-        tokens=patches + int(getattr(tower, "num_prefix_tokens", 0)),
+        tokens=patches + prefix,
         patches=patches,
         patch_size=patch_size,
+        block_lengths=lengths,
+        method=own,
     )
 
 
@@ -163,10 +176,12 @@ def oft_analytic_flops(
     model: nn.Module, seq_len_per_layer: list[int], kv_len_per_layer: list[int] | None = None,
     mlp_len_per_layer: list[int] | None = None,
 ) -> StageFlops:
-    """Closed-form per-stage FLOPs of ``model`` (any device, meta included)."""
+    """Closed-form per-stage FLOPs of ``model`` (any device, meta included); the towers at
+    the lengths of the model's tower method, if one is attached."""
     cfg = model.config
     vis = model.vision_backbone
-    towers = [tower_dims(t, len(t.blocks)) for t in (vis.featurizer, vis.fused_featurizer)]
+    method = getattr(vis, "tower_method", None)
+    towers = [tower_dims(t, len(t.blocks), method) for t in (vis.featurizer, vis.fused_featurizer)]
     text = cfg.text
     return analytic_flops(
         towers,

@@ -57,7 +57,7 @@ def openvla_analytic_flops(
     text = cfg.text
     steps = cfg.action_dim if steps is None else steps
     vis = model.vision_backbone
-    towers = [tower_dims(t, len(t.blocks)) for t in (vis.featurizer, vis.fused_featurizer)]
+    towers = [tower_dims(t, len(t.blocks), getattr(vis, "tower_method", None)) for t in (vis.featurizer, vis.fused_featurizer)]
     keys = kv_len_per_layer or seq_len_per_layer
     mlps = mlp_len_per_layer or seq_len_per_layer
     cache = decode_kv_len_per_layer or keys

@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from team_vla.flops.stages import StageFlops, count_flops, per_sample
+from team_vla.flops.stages import StageFlops, count_flops, per_sample, siglip_tower_flops
 
 __all__ = ["pi0_analytic_flops", "pi0_counted_flops", "pi0_trace_flops", "pi0_meta_model", "is_pi0"]
 
@@ -39,14 +39,6 @@ def pi0_meta_model(config: Any) -> nn.Module:
 
     with torch.device("meta"):
         return Pi0(config)
-
-
-def _siglip_view(cfg: Any) -> float:
-    v = cfg.vision
-    p, d = v.num_patches, v.hidden_size
-    patch = 2.0 * p * 3 * v.patch_size**2 * d
-    layer = 2.0 * p * (4 * d * d + 2 * d * v.intermediate_size) + 4.0 * p * p * d
-    return patch + v.num_hidden_layers * layer
 
 
 def _gemma_layer(g: Any, n: int, keys: int, n_mlp: int, kv_only: bool) -> float:
@@ -81,8 +73,10 @@ def pi0_analytic_flops(
     kv_len_per_layer: list[int] | None = None,
     mlp_len_per_layer: list[int] | None = None,
     num_steps: int | None = None,
+    towers: Any = None,
 ) -> StageFlops:
-    """Per-stage FLOPs of one sample with ``views`` valid camera views (SigLIP runs on each)
+    """Per-stage FLOPs of one sample with ``views`` valid camera views (SigLIP runs on each,
+    at the lengths of ``towers``, a tower method, when given)
     and the given prefix tokens entering each layer (``kv_len_per_layer``: the keys each
     layer ended with, which the expert attends to; ``mlp_len_per_layer``: tokens each MLP ran
     on, 0 = K/V only; None = the last layer K/V only, every other layer full)."""
@@ -102,7 +96,7 @@ def pi0_analytic_flops(
     steps = config.num_steps if num_steps is None else num_steps
     p = config.vision.num_patches
     return StageFlops(
-        vision=views * _siglip_view(config),
+        vision=views * siglip_tower_flops(config.vision, towers),
         projector=views * 2.0 * p * config.vision.hidden_size * config.vlm.width,
         backbone_layers=[_gemma_layer(config.vlm, n, n, m, m == 0) for n, m in zip(seq_len_per_layer, mlps)],
         head=steps * _expert_step(config, keys),
@@ -126,7 +120,7 @@ def pi0_trace_flops(
     if lengths is None:
         raise ValueError(f"seq_len_per_layer needs {model.config.vlm.depth} entries (one per layer), got 0")
     return pi0_analytic_flops(model.config, views, lengths, one(kv_len_per_layer, "key counts"),
-                              one(mlp_len_per_layer, "MLP token counts"))
+                              one(mlp_len_per_layer, "MLP token counts"), towers=getattr(model, "tower_method", None))
 
 
 def pi0_counted_flops(

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from team_vla.flops.stages import StageFlops, count_flops, per_sample
+from team_vla.flops.stages import StageFlops, count_flops, per_sample, siglip_tower_flops
 
 __all__ = ["smolvla_analytic_flops", "smolvla_counted_flops", "smolvla_meta_model", "smolvla_trace_flops", "is_smolvla"]
 
@@ -39,14 +39,6 @@ def smolvla_meta_model(config: Any = None) -> nn.Module:
 
     with torch.device("meta"):
         return SmolVLA(config if config is not None else SmolVLAConfig.full())
-
-
-def _tower(cfg: Any) -> float:
-    v = cfg.vision
-    p, d = v.num_patches, v.hidden_size
-    patch = 2.0 * p * 3 * v.patch_size**2 * d
-    block = 2.0 * p * (4 * d * d + 2 * d * v.intermediate_size) + 4.0 * p * p * d
-    return patch + v.num_hidden_layers * block
 
 
 def _decoder_layer(width: int, g: Any, mlp_dim: int, n: int, keys: int, n_mlp: int, own_kv: bool, kv_only: bool = False) -> float:
@@ -70,7 +62,7 @@ def _expert_step(cfg: Any, keys: list[int]) -> float:
 
 def smolvla_analytic_flops(
     config: Any, views: int, seq_len_per_layer: list[int], kv_len_per_layer: list[int] | None = None,
-    mlp_len_per_layer: list[int] | None = None, num_steps: int | None = None,
+    mlp_len_per_layer: list[int] | None = None, num_steps: int | None = None, towers: Any = None,
 ) -> StageFlops:
     """Per-stage FLOPs of one sample with ``views`` valid cameras and the given prefix tokens
     entering each layer (``kv_len_per_layer``: keys each layer ended with, which its expert
@@ -93,7 +85,7 @@ def smolvla_analytic_flops(
     vkv, ekv = t.num_kv_heads * t.head_dim, x.num_kv_heads * x.head_dim
     cross = sum(2.0 * 2 * k * vkv * ekv for i, k in enumerate(keys) if config.is_cross_layer(i))
     return StageFlops(
-        vision=views * _tower(config),
+        vision=views * siglip_tower_flops(config.vision, towers),
         projector=views * 2.0 * config.tokens_per_camera * config.vision.hidden_size * config.scale_factor**2 * t.width,
         proprio=2.0 * config.max_state_dim * t.width,
         backbone_layers=[_decoder_layer(t.width, t, t.mlp_dim, n, n, m, True, kv_only=m == 0)
@@ -115,7 +107,7 @@ def smolvla_trace_flops(
     if lengths is None:
         raise ValueError(f"seq_len_per_layer needs {model.config.num_vlm_layers} entries (one per layer), got 0")
     return smolvla_analytic_flops(model.config, views, lengths, one(kv_len_per_layer, "key counts"),
-                                  one(mlp_len_per_layer, "MLP token counts"))
+                                  one(mlp_len_per_layer, "MLP token counts"), towers=getattr(model, "tower_method", None))
 
 
 def _count(fn: Any, *args: Any, **kwargs: Any) -> float:

@@ -63,3 +63,23 @@ def per_sample(rows: list[list[int]] | list[int], sample: int, name: str) -> lis
     if any(n < 0 for n in lengths):
         raise ValueError(f"{name} must be >= 0, got {lengths}")
     return lengths
+
+
+def vit_block_flops(n_attn: int, n_mlp: int, d: int, mlp_hidden: int) -> float:
+    """One ViT block: q/k/v/o projections and QK^T, AV at ``n_attn`` tokens, the MLP at
+    ``n_mlp`` (a tower method merges between them, or runs only one branch merged)."""
+    return 2.0 * n_attn * 4 * d * d + 4.0 * n_attn * n_attn * d + 2.0 * n_mlp * 2 * d * mlp_hidden
+
+
+def siglip_tower_flops(v: Any, towers: Any = None) -> float:
+    """One image through a SigLIP tower of config ``v`` (patch conv + every layer); under a
+    tower method (``compress.towers.TowerMethod``, docs/towers.md) each layer at its own
+    (attention, MLP) lengths, plus the method's matching matmuls."""
+    p, d = v.num_patches, v.hidden_size
+    patch = 2.0 * p * 3 * v.patch_size**2 * d
+    if towers is None:
+        return patch + v.num_hidden_layers * vit_block_flops(p, p, d, v.intermediate_size)
+    g = v.image_size // v.patch_size
+    lengths = towers.lengths(v.num_hidden_layers, 0, (g, g))
+    own = towers.matching_flops(v.num_hidden_layers, 0, (g, g), d // v.num_attention_heads, d)
+    return patch + sum(vit_block_flops(a, m, d, v.intermediate_size) for a, m in lengths) + own

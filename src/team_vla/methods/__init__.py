@@ -11,6 +11,7 @@ from typing import Any
 from team_vla.compress.api import registry
 # registration order = listing order
 from team_vla.methods import team, random, uniform, fastv, sparsevlm, efficientvla, tome, vla_cache, specprune  # noqa: F401, I001
+from team_vla.methods import tower_tome, tower_tomesd  # noqa: F401  (the tower stage's methods)
 from team_vla.methods.efficientvla import EfficientVLACompressor, EfficientVLAOptions
 from team_vla.methods.fastv import FastVCompressor, FastVOptions
 from team_vla.methods.random import RandomCompressor, RandomOptions

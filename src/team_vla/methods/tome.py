@@ -40,7 +40,8 @@ from torch import Tensor
 from team_vla.compress.api import register_method
 from team_vla.compress.base import Compressor, SequenceState, Timer
 from team_vla.compress.layout import Role, gather_tokens
-from team_vla.methods.common import rank_desc, visual_slots
+from team_vla.methods.common import visual_slots
+from team_vla.ops.bipartite import bipartite_soft_matching, merge_in_place
 from team_vla.methods.options import MethodOptions, check_bool, check_choice, check_float, check_int
 
 
@@ -94,33 +95,12 @@ def bipartite_merge_ordered(x: Tensor, metric: Tensor, sizes: Tensor, r: int) ->
     ToMe's code returns them, ``cat([unmerged A, all B])`` with the unmerged A by their best
     match descending (``tome/merge.py`` L59-62, L80; the re-sort of L66-68 applies only with
     a class token, which the visual span has not)."""
-    b, n, d = x.shape
-    r = min(r, n // 2)
+    b, n, _ = x.shape
+    matching = bipartite_soft_matching(metric, r)
+    out, new_sizes = merge_in_place(x, sizes, matching.src, matching.dst)
     kept = torch.ones(b, n, dtype=torch.bool, device=x.device)
-    if r <= 0:
-        return x, sizes, kept, torch.arange(n, device=x.device).expand(b, n)
-    m = torch.nn.functional.normalize(metric.float(), dim=-1)
-    a_idx = torch.arange(0, n, 2, device=x.device)
-    b_idx = torch.arange(1, n, 2, device=x.device)
-    scores = m[:, a_idx] @ m[:, b_idx].transpose(1, 2)  # (B, Na, Nb)
-    best, partner = scores.max(dim=-1)
-    ranked = rank_desc(best)
-    src = ranked[:, :r]  # A slots merged away, best matches first
-    dst = torch.gather(partner, 1, src)
-    src_tok, dst_tok = a_idx[src], b_idx[dst]  # (B, r) token slots
-    weighted = x.float() * sizes[..., None]
-    rows = torch.arange(b, device=x.device)[:, None].expand_as(src_tok)
-    acc = weighted.clone()
-    acc.index_put_((rows, dst_tok), weighted[rows, src_tok], accumulate=True)
-    new_sizes = sizes.clone()
-    new_sizes.index_put_((rows, dst_tok), sizes[rows, src_tok], accumulate=True)
-    merged = (acc / new_sizes[..., None]).to(x.dtype)
-    touched = torch.zeros(b, n, dtype=torch.bool, device=x.device)
-    touched[rows, dst_tok] = True
-    out = torch.where(touched[..., None], merged, x)  # untouched tokens keep their exact values
-    kept[rows, src_tok] = False
-    order = torch.cat([a_idx[ranked[:, r:]], b_idx.expand(b, -1)], dim=1)
-    return out, new_sizes, kept, order
+    kept.scatter_(1, matching.src, False)
+    return out, new_sizes, kept, matching.order
 
 
 class ToMeCompressor(Compressor):

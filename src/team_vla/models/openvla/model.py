@@ -28,6 +28,7 @@ from torch import Tensor, nn
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
 from team_vla.compress.host import CompressorHost
+from team_vla.compress.towers import TowerHost
 from team_vla.compress.layout import TokenLayout
 from team_vla.config import TeamConfig
 from team_vla.models.openvla.config import OpenVLAConfig
@@ -75,7 +76,7 @@ class CausalLanguageModel(nn.Module):
         self.lm_head = nn.Linear(config.text.hidden_size, config.text.vocab_size, bias=False)
 
 
-class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
+class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, TowerHost, nn.Module):
     """The clean-room original OpenVLA policy."""
 
     passes_frames = True  # the forward recovers the 0-255 frames from its pixel values

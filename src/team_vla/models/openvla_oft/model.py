@@ -24,6 +24,7 @@ from torch import Tensor, nn
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
 from team_vla.compress.host import CompressorHost
 from team_vla.compress.layout import TokenLayout, gather_tokens, pack_positions
+from team_vla.compress.towers import TowerHost
 from team_vla.models.prismatic import checkpoint as ckpt
 from team_vla.models.prismatic.backbone import LlamaBackbone
 from team_vla.models.prismatic.config import OFTConfig
@@ -67,7 +68,7 @@ class LanguageModel(nn.Module):
         self.model = LlamaBackbone(config.text)
 
 
-class OpenVLAOFT(PrismaticProperties, ProcessorSlot, CompressorHost, nn.Module):
+class OpenVLAOFT(PrismaticProperties, ProcessorSlot, CompressorHost, TowerHost, nn.Module):
     """The clean-room OpenVLA-OFT policy."""
 
     passes_frames = True  # the forward recovers the 0-255 frames from its pixel values

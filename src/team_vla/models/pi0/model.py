@@ -34,6 +34,7 @@ from torch.nn import functional as F
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
 from team_vla.compress.host import CompressorHost
+from team_vla.compress.towers import TowerHost
 from team_vla.compress.layout import Role, TokenLayout
 from team_vla.config import TeamConfig
 from team_vla.models.pi0.config import Pi0Config
@@ -104,7 +105,7 @@ class PrefixCache:
     hidden: Tensor | None  # final-norm prefix hidden states (only with need_hidden)
 
 
-class Pi0(CompressorHost, nn.Module):
+class Pi0(CompressorHost, TowerHost, nn.Module):
     """The clean-room pi0 / pi0.5 policy."""
 
     def __init__(self, config: Pi0Config) -> None:
@@ -144,6 +145,10 @@ class Pi0(CompressorHost, nn.Module):
     @property
     def vision(self) -> VisionModel:
         return self.paligemma_with_expert.paligemma.model.vision_tower
+
+    def tower_module(self) -> nn.Module:
+        """The module holding the tower stage (``TowerHost``): SigLIP."""
+        return self.vision.vision_model
 
     @property
     def projector(self) -> Projector:

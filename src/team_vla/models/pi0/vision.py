@@ -18,6 +18,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from team_vla.compress.towers import TowerMethod, run_tower
 from team_vla.models.pi0.config import SiglipConfig
 
 __all__ = ["SiglipVisionTower", "VisionModel", "Projector"]
@@ -46,12 +47,22 @@ class SiglipAttention(nn.Module):
         self.out_proj = nn.Linear(d, d)
 
     def forward(self, x: Tensor) -> Tensor:
+        return self._attend(x, None)[0]
+
+    def with_keys(self, x: Tensor, key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The attention output and the keys' head mean (B, S, head_dim); ``key_bias`` (B, S)
+        is added to every query's logit of each key (the tower stage's proportional attention)."""
+        out, k = self._attend(x, key_bias)
+        return out, k.mean(dim=1)
+
+    def _attend(self, x: Tensor, key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
         b, s, d = x.shape
         q = self.q_proj(x).view(b, s, self.num_heads, self.head_dim).transpose(1, 2)
         k = self.k_proj(x).view(b, s, self.num_heads, self.head_dim).transpose(1, 2)
         v = self.v_proj(x).view(b, s, self.num_heads, self.head_dim).transpose(1, 2)
-        out = F.scaled_dot_product_attention(q, k, v)
-        return self.out_proj(out.transpose(1, 2).reshape(b, s, d))
+        mask = None if key_bias is None else key_bias[:, None, None, :].to(q.dtype)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.out_proj(out.transpose(1, 2).reshape(b, s, d)), k
 
 
 class SiglipMLP(nn.Module):
@@ -83,6 +94,33 @@ class SiglipEncoder(nn.Module):
         self.layers = nn.ModuleList([SiglipEncoderLayer(cfg) for _ in range(cfg.num_hidden_layers)])
 
 
+class SiglipTowerBlocks:
+    """The encoder layers as :class:`team_vla.compress.towers.TowerBlocks` (the stock layer,
+    and its pre-norms / attention / MLP branches, the same maths)."""
+
+    def __init__(self, layers: nn.ModuleList) -> None:
+        self.layers = layers
+
+    @property
+    def num_blocks(self) -> int:
+        return len(self.layers)
+
+    def block(self, i: int, x: Tensor) -> Tensor:
+        return self.layers[i](x)
+
+    def norm1(self, i: int, x: Tensor) -> Tensor:
+        return self.layers[i].layer_norm1(x)
+
+    def attention(self, i: int, h: Tensor, key_bias: Tensor | None) -> tuple[Tensor, Tensor]:
+        return self.layers[i].self_attn.with_keys(h, key_bias)
+
+    def norm2(self, i: int, x: Tensor) -> Tensor:
+        return self.layers[i].layer_norm2(x)
+
+    def mlp(self, i: int, h: Tensor) -> Tensor:
+        return self.layers[i].mlp(h)
+
+
 class SiglipVisionTower(nn.Module):
     """``vision_model``: embeddings, encoder, post_layernorm."""
 
@@ -92,6 +130,19 @@ class SiglipVisionTower(nn.Module):
         self.embeddings = SiglipEmbeddings(cfg)
         self.encoder = SiglipEncoder(cfg)
         self.post_layernorm = nn.LayerNorm(cfg.hidden_size, eps=cfg.layer_norm_eps)
+        self.tower_method: TowerMethod | None = None  # the tower stage (compress.towers); None = stock
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        g = self.cfg.image_size // self.cfg.patch_size
+        return g, g
+
+    def check_tower_method(self, method: TowerMethod) -> None:
+        method.check_tower(len(self.encoder.layers), self.cfg.num_patches, 0, self.grid)
+
+    def tower_lengths(self) -> dict[str, list[tuple[int, int]]]:
+        """One image's (attention, MLP) token counts per layer under the tower method."""
+        return {"siglip": (self.tower_method or TowerMethod()).lengths(len(self.encoder.layers), 0, self.grid)}
 
     def forward(self, pixels: Tensor) -> Tensor:
         """(N, 3, S, S) in [-1, 1] -> (N, patches, hidden) after the final LayerNorm."""
@@ -100,8 +151,11 @@ class SiglipVisionTower(nn.Module):
             raise ValueError(f"images must be (N, 3, {size}, {size}), got {tuple(pixels.shape)}")
         x = self.embeddings(pixels)
         x = x.to(self.encoder.layers[0].self_attn.q_proj.weight.dtype) if len(self.encoder.layers) else x
-        for layer in self.encoder.layers:
-            x = layer(x)
+        if self.tower_method is not None:
+            x = run_tower(x, self.tower_method, SiglipTowerBlocks(self.encoder.layers), 0, self.grid, "siglip")
+        else:
+            for layer in self.encoder.layers:
+                x = layer(x)
         return self.post_layernorm(x)
 
 

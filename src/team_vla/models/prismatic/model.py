@@ -29,6 +29,10 @@ class PrismaticProperties:
     language_model: nn.Module
     vision_backbone: nn.Module
 
+    def tower_module(self) -> nn.Module:
+        """The module holding the tower stage (``TowerHost``): both towers."""
+        return self.vision_backbone
+
     #: prompt tokens (BOS to the closing 29871) the bucket ladder plans for: LIBERO's prompts
     #: hold 20 to 38; a longer one runs at its own width (a compiled model's eager fallback)
     prompt_slots: int = 64

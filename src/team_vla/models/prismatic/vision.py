@@ -18,7 +18,9 @@ import torch
 from timm.layers import LayerScale
 from torch import Tensor, nn
 
+from team_vla.compress.towers import TowerMethod, run_tower
 from team_vla.models.prismatic.config import OFTConfig
+from team_vla.models.prismatic.tower_blocks import TimmTowerBlocks
 
 __all__ = ["ScaleFactor", "build_tower", "tower_features", "FusedVisionBackbone", "UNUSED_TOWER_PARTS"]
 
@@ -69,9 +71,18 @@ def build_tower(
     return tower
 
 
-def tower_features(tower: nn.Module, images: Tensor) -> Tensor:
-    """(N, 3, H, W) -> (N, patches, dim): trimmed blocks, no norm, prefix tokens dropped."""
-    x = tower.forward_features(images)
+def tower_features(tower: nn.Module, images: Tensor, method: TowerMethod | None = None, label: str = "tower") -> Tensor:
+    """(N, 3, H, W) -> (N, patches, dim): trimmed blocks, no norm, prefix tokens dropped.
+
+    With a tower ``method`` the blocks run through :func:`team_vla.compress.towers.run_tower`
+    (timm's ``forward_features`` step by step: patch embed, position embedding, patch drop,
+    pre-norm, the blocks, norm) and come back on the full grid."""
+    if method is None:
+        x = tower.forward_features(images)
+    else:
+        x = tower.norm_pre(tower.patch_drop(tower._pos_embed(tower.patch_embed(images))))
+        grid = tuple(int(g) for g in tower.patch_embed.grid_size)
+        x = tower.norm(run_tower(x, method, TimmTowerBlocks(tower), tower.num_prefix_tokens, grid, label))
     return x[:, tower.num_prefix_tokens :]
 
 
@@ -95,6 +106,25 @@ class FusedVisionBackbone(nn.Module):
         self.grid = grids[0][0]
         self.image_size = config.image_sizes[0]
         self.embed_dim = self.featurizer.embed_dim + self.fused_featurizer.embed_dim
+        self.tower_method: TowerMethod | None = None  # the tower stage (compress.towers); None = stock
+
+    def towers(self) -> dict[str, nn.Module]:
+        return {"featurizer": self.featurizer, "fused_featurizer": self.fused_featurizer}
+
+    def check_tower_method(self, method: TowerMethod) -> None:
+        """Every tower has timm's plain blocks and the method accepts its shape."""
+        for name, tower in self.towers().items():
+            blocks = TimmTowerBlocks(tower)
+            prefix = tower.num_prefix_tokens
+            method.check_tower(blocks.num_blocks, prefix + self.grid * self.grid, prefix, (self.grid, self.grid))
+
+    def tower_lengths(self) -> dict[str, list[tuple[int, int]]]:
+        """Per tower, per block, one image's (attention, MLP) token counts under the tower method."""
+        method = self.tower_method or TowerMethod()
+        return {
+            name: method.lengths(len(t.blocks), t.num_prefix_tokens, (self.grid, self.grid))
+            for name, t in self.towers().items()
+        }
 
     @property
     def patches_per_image(self) -> int:
@@ -112,7 +142,7 @@ class FusedVisionBackbone(nn.Module):
                 f"got {tuple(pixel_values.shape)}"
             )
         x = pixel_values.reshape(b * v, 6, h, w)
-        a = tower_features(self.featurizer, x[:, :3])
-        s = tower_features(self.fused_featurizer, x[:, 3:])
+        a = tower_features(self.featurizer, x[:, :3], self.tower_method, "featurizer")
+        s = tower_features(self.fused_featurizer, x[:, 3:], self.tower_method, "fused_featurizer")
         feats = torch.cat([a, s], dim=-1)
         return feats.reshape(b, v * feats.shape[1], feats.shape[2])

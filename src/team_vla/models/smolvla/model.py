@@ -33,6 +33,7 @@ from torch.nn import functional as F
 
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState, Timer
 from team_vla.compress.host import CompressorHost
+from team_vla.compress.towers import TowerHost
 from team_vla.compress.layout import Role, Segment, TokenLayout
 from team_vla.config import TeamConfig
 from team_vla.models.fast_fill import fill_from_pool, normal_pool
@@ -123,7 +124,7 @@ class SmolPrefixCache:
     hidden: Tensor | None  # final-norm prefix hidden states (only with need_hidden)
 
 
-class SmolVLA(CompressorHost, nn.Module):
+class SmolVLA(CompressorHost, TowerHost, nn.Module):
     """The clean-room SmolVLA policy (LeRobot 0.6.1's inference pipeline)."""
 
     def __init__(self, config: SmolVLAConfig) -> None:
@@ -144,6 +145,10 @@ class SmolVLA(CompressorHost, nn.Module):
     @property
     def vision(self) -> SmolVisionTower:
         return self.model.vlm_with_expert.vlm.model.vision_model
+
+    def tower_module(self) -> nn.Module:
+        """The module holding the tower stage (``TowerHost``): SigLIP."""
+        return self.vision
 
     @property
     def connector(self) -> Connector:

@@ -7,7 +7,9 @@ tanh-GELU MLP, LayerNorm eps 1e-6). Position ids are ``arange(1024)`` for the fu
 
 Its forward is an explicit loop over blocks with one hook point, ``block_hook(i, x) -> x``
 before block i: a tower-side token-merging stage attaches there (``x`` is (N, patches, D)
-with every row still a full grid when it returns).
+with every row still a full grid when it returns). The tower stage of issue 30
+(``tower_method``, docs/towers.md) runs the blocks through ``compress.towers.run_tower``
+instead, which hands its tokens back on the full grid, so pixel shuffle sees 1024 patches.
 
 The connector (transformers ``SmolVLMConnector``): pixel shuffle with factor f = 4 -- token
 (i, j) of the 8 x 8 output grid concatenates the 4 x 4 block of patches rows 4i..4i+3,
@@ -21,7 +23,8 @@ from typing import Callable
 
 from torch import Tensor, nn
 
-from team_vla.models.pi0.vision import SiglipVisionTower
+from team_vla.compress.towers import run_tower
+from team_vla.models.pi0.vision import SiglipTowerBlocks, SiglipVisionTower
 
 __all__ = ["SmolVisionTower", "Connector", "pixel_shuffle"]
 
@@ -38,6 +41,9 @@ class SmolVisionTower(SiglipVisionTower):
         if pixels.dim() != 4 or tuple(pixels.shape[1:]) != (3, size, size):
             raise ValueError(f"images must be (N, 3, {size}, {size}), got {tuple(pixels.shape)}")
         x = self.embeddings(pixels)
+        if self.tower_method is not None:  # the tower stage (compress.towers): the grid comes back whole
+            x = run_tower(x, self.tower_method, SiglipTowerBlocks(self.encoder.layers), 0, self.grid, "siglip")
+            return self.post_layernorm(x)
         for i, block in enumerate(self.encoder.layers):
             if self.block_hook is not None:
                 x = self.block_hook(i, x)
