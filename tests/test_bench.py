@@ -109,7 +109,7 @@ def test_interleaved_rounds_time_every_config_with_the_given_timer() -> None:
                               proprio=harness.make_inputs(0)[1], timer=timer)
     assert out["full"].total == out["paper"].total == [7.5, 7.5]  # warm-up discarded
     assert len(FakeEvent.log) == 2 * 3 * 6 and harness.paired_ratio(out["full"].total, out["paper"].total) == 1.0
-    assert out["paper"].stats.visual_after_stage2 == [80] and model.compressor.name == "none"
+    assert out["paper"].stats.resolve().visual_after_stage2 == [80] and model.compressor.name == "none"
     with pytest.raises(ValueError, match="needs the full model"):
         harness.interleaved(model, {"paper": specs["paper"]}, 1, 0, None, None)
 

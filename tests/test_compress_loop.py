@@ -94,7 +94,7 @@ def test_both_model_families_call_one_method_in_the_same_order() -> None:
         assert _names(rec.calls) == [("begin",), ("before_backbone",), ("before_layer", 0), ("transform_kv", 0),
                                      ("before_layer", 1), ("after_attention", 1),
                                      *[("before_layer", i) for i in range(2, depth)], ("end",)], type(model).__name__
-        assert len(rec.stats.seq_len_per_layer) == len(rec.stats.kv_len_per_layer) == depth
+        assert len(rec.stats.resolve().seq_len_per_layer) == len(rec.stats.resolve().kv_len_per_layer) == depth
         seen.append(depth)
     assert seen == [2, 18]  # OFT's tiny backbone and pi0's tiny prefix
 

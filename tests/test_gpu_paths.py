@@ -53,7 +53,8 @@ def test_cuda_stage_timer_records_events_and_waits_once_after_the_forward(monkey
     assert FakeEvent.synced == []  # nothing waited for during the "forward"
     method.take_timings(timing)  # the model's merge keeps them pending
     assert FakeEvent.synced == []
-    got = method.timings_ms  # the first read: one wait, for the last event
+    assert method.timings_ms == {}  # a plain field: the events wait for resolve()
+    got = method.resolve().timings_ms  # after the forward: one wait, for the last event
     assert len(FakeEvent.synced) == 1
     assert got == {"method.select": 3.0, "vision": 1.5, "backbone": 1.5}  # each pair 1.5 apart, repeats summed
     assert method.as_dict()["timings_ms"] == got and len(FakeEvent.synced) == 1

@@ -128,7 +128,7 @@ def test_every_method_keeps_the_contract(backbone: LlamaBackbone, method: str, d
         assert lay.count(role).tolist() == lay_in.count(role).tolist()
     visual = lay.count(Role.VISUAL)
     assert bool((visual >= 1).all()), visual
-    stats = compressor.stats
+    stats = compressor.stats.resolve()
     assert len(stats.seq_len_per_layer) == DEPTH and all(len(row) == b for row in stats.seq_len_per_layer)
     full = lay_in.lengths().tolist()
     for row in stats.seq_len_per_layer:

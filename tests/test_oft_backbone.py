@@ -109,8 +109,8 @@ def test_hook_order_and_shapes(tiny: OpenVLAOFT) -> None:
     # the explicit-softmax layer gives the SDPA result (reordered float32 sums of 2 layers, tests/bounds.py: 6e-6)
     torch.testing.assert_close(out.final_hidden_states, base.final_hidden_states, rtol=1e-5, atol=1e-5)
     assert tiny.last_stats is rec.stats
-    assert rec.stats.seq_len_per_layer == [[s], [s]]
-    assert rec.stats.visual_in == [512]
+    assert rec.stats.resolve().seq_len_per_layer == [[s], [s]]
+    assert rec.stats.resolve().visual_in == [512]
 
 
 def test_identity_compressor_is_bit_identical(tiny: OpenVLAOFT) -> None:

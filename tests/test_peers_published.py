@@ -203,7 +203,7 @@ def test_specprune_reference_is_the_step_frame_the_motion_picks(speed: float) ->
     moved = 8 * speed  # |sum of the executed translations|
     prev_t = _code_prev_t(moved)
     back = prev_t - 1  # replay_images[-prev_T]: the current frame is [-1]
-    assert c.stats.info["reference_steps_back"] == back and 1 <= back <= 5
+    assert c.stats.resolve().info["reference_steps_back"] == back and 1 <= back <= 5
     # the moving patches are those that differ between F_8 and the reference F_{8 - back}
     non_static = sorted(p for p in range(16) if not bool(c._static[0, p]))
     assert non_static == sorted({8, 8 - back}) and not bool((~c._static[1]).any())

@@ -216,7 +216,7 @@ def test_rowwise_team_with_random_expansion_equals_single_calls(tiny: OpenVLAOFT
     got = _batch_call(tiny, frames)
     for i, (actions, kept) in enumerate(alone):
         np.testing.assert_allclose(got[i], actions, **TOL)
-        assert comps[i].stats.visual_after_stage1[0] == kept
+        assert comps[i].stats.resolve().visual_after_stage1[0] == kept
 
 
 def test_rowwise_refuses_a_shared_instance() -> None:

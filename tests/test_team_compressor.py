@@ -52,7 +52,7 @@ def test_context_only_counts(u: float, kept: int) -> None:
     comp = TeamCompressor(TeamConfig(context_ratio=u, merge_budget=None, use_anchors=False))
     out = run(comp, make_state([12]))[0]
     assert int(out.layout.count(Role.VISUAL)) == kept
-    assert sum(comp.stats.visual_after_stage1[0]) == kept
+    assert sum(comp.stats.resolve().visual_after_stage1[0]) == kept
     # non-visual tokens all survive, readout intact
     assert int(out.layout.count(Role.INSTRUCTION)) == 12
     assert int(out.layout.readout_count) == 56
@@ -65,7 +65,7 @@ def test_exactly_m_visual_tokens_after_the_merge_layer(m: int) -> None:
     assert int(states[0].layout.count(Role.VISUAL)) > m  # stage 1 kept more than M
     assert int(states[2].layout.count(Role.VISUAL)) > m  # before layer 2: untouched
     assert int(states[3].layout.count(Role.VISUAL)) == m
-    assert comp.stats.visual_after_stage2 == [m]
+    assert comp.stats.resolve().visual_after_stage2 == [m]
     assert int(states[3].layout.readout_count) == 56
 
 
@@ -154,7 +154,7 @@ def test_sparse_draws_come_from_one_cpu_generator_seeded_by_the_config() -> None
 def test_stats_are_recorded() -> None:
     comp = TeamCompressor(TeamConfig.preset("libero_goal", merge_layer=2))
     run(comp, make_state([10]))
-    s = comp.stats
+    s = comp.stats.resolve()
     assert s.visual_in == [512]
     assert len(s.visual_after_stage1[0]) == 2 and sum(s.visual_after_stage1[0]) >= 128
     assert s.visual_after_stage2 == [80]
@@ -172,7 +172,7 @@ def test_zero_context_without_anchors_keeps_one_token_a_view_and_warns() -> None
     comp = TeamCompressor(TeamConfig(context_ratio=0.0, use_anchors=False, merge_budget=None))
     with pytest.warns(RuntimeWarning, match="kept no visual token"):
         out = run(comp, make_state([4]))[0]
-    assert comp.stats.visual_after_stage1 == [[1, 1]]
+    assert comp.stats.resolve().visual_after_stage1 == [[1, 1]]
     assert int(out.layout.count(Role.VISUAL)) == 2
 
 

@@ -73,7 +73,7 @@ def test_the_rollout_resets_the_state_at_every_episode_start(method: str) -> Non
     for seed in (0, 1):
         result = run_episode(env, policy, "open the drawer", np.zeros(3), seed=seed, max_steps=24, num_noops=1)
         assert result.num_queries == 3
-        infos.append(dict(c.stats.info))
+        infos.append(dict(c.stats.resolve().info))
     # reset first at every episode start, and it clears the state; the first query sees none
     assert events == [("reset", False), ("query", False), ("query", True), ("query", True)] * 2
     if method == "vla_cache":

@@ -73,10 +73,10 @@ def test_static_stage_keeps_moving_patches_and_the_attention_protected_ones() ->
     first = state_with(a)
     c.begin(first)
     c.end(first)  # the first query compares the frame with itself: all 32 patches static
-    assert c.stats.info["static"] == [16, 16]
+    assert c.stats.resolve().info["static"] == [16, 16]
     s0 = state_with(b)
     c.begin(s0)
-    assert c.stats.info["static"] == [14, 15] and c.attention_layers == {0, 1}
+    assert c.stats.resolve().info["static"] == [14, 15] and c.attention_layers == {0, 1}
     layer0 = {(0, 7): 0.9, (0, 3): 0.8, (0, 12): 0.7, (1, 9): 0.9, (1, 2): 0.8, (1, 14): 0.7}
     c.after_attention(0, attention_to(s0, layer0), s0)
     s1 = c.before_layer(1, s0)
@@ -93,7 +93,7 @@ def test_static_stage_keeps_moving_patches_and_the_attention_protected_ones() ->
     lay = s2.layout
     vis = lay.visual[0]
     assert torch.equal(s2.position_ids[0][vis], 1 + lay.views[0][vis] * 16 + lay.patches[0][vis])  # original ids
-    assert c.stats.visual_after_stage1 == [[5, 4]] and c.stats.visual_after_stage2 == [7]
+    assert c.stats.resolve().visual_after_stage1 == [[5, 4]] and c.stats.resolve().visual_after_stage2 == [7]
     assert c.before_layer(3, s2) is s2
 
 
@@ -171,7 +171,7 @@ def test_dynamic_stage_ranks_each_camera_alone_and_cuts_after_its_layers() -> No
     c = SpecPruneCompressor(opts)
     c.check_model(8)
     c.begin(state)
-    assert c.stats.info["static"] == [0, 0] and c.attention_layers == {0}
+    assert c.stats.resolve().info["static"] == [0, 0] and c.attention_layers == {0}
     probs = torch.zeros(1, 1, s, s)
     # agent view (positions 1..256) gets far more attention than the wrist view (257..512); within
     # each view a later patch gets more: a joint ranking would keep the whole agent view
@@ -233,7 +233,7 @@ def test_synthetic_history_drives_the_mode_of_the_next_query() -> None:
     for _ in range(7):  # the 7 steps between the queries hand their frames over
         c.observe_step_frames(a[0])
     c.begin(state_with(b))
-    info = c.stats.info
+    info = c.stats.resolve().info
     assert info["mode"] == PRECISE and info["steps_since_query"] == 8
     assert info["moved"] == pytest.approx(4.3) and info["reference_prev_t"] == reference_prev_t(4.3)
     # z up: coarse, then precise with 6 queued: the code clears the queue, 2 actions run

@@ -52,7 +52,7 @@ Hooks that a method needs, and what the model promises in return:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Sequence, Union
 
 import torch
@@ -164,10 +164,10 @@ class CompressionStats:
     """Accounting of the last forward pass (per sample where it varies).
 
     Nothing here reads the device during the forward: the loop and the methods record device
-    tensors (:meth:`defer`, :meth:`append_layer`) and the first read of any field converts
-    every pending value at once, in one transfer (``model.last_stats``, the eval store and
-    the server read them after the actions). The fields read as the same plain lists as
-    they always did.
+    tensors (:meth:`defer`, :meth:`append_layer`) and CUDA events (:meth:`add_events`), and
+    :meth:`resolve` converts every pending value at once, in one transfer, after the forward
+    (``model.last_stats`` resolves when read; the eval store and the server read that after
+    the actions). Until then a deferred field holds None (a per-layer series, None entries).
     """
 
     visual_in: list[int] = field(default_factory=list)
@@ -191,67 +191,51 @@ class CompressionStats:
     state_bytes: list[int] = field(default_factory=list)
     #: method-specific per-forward facts, JSON-friendly (e.g. a temporal method's mode)
     info: dict[str, Any] = field(default_factory=dict)
-
-    def __getattribute__(self, name: str) -> Any:
-        if name in _LAZY_FIELDS:
-            d = object.__getattribute__(self, "__dict__")
-            pending = d.get("_pending")
-            if pending and (name == "as_dict" or any(n == name for n, _, _ in pending)):
-                object.__getattribute__(self, "resolve")()
-            if d.get("_events") and name in ("timings_ms", "as_dict"):
-                object.__getattribute__(self, "_resolve_events")()
-        return object.__getattribute__(self, name)
+    #: (field, slot in its series or None for the whole field, value) converted by resolve()
+    _pending: list[tuple[str, int | None, Deferred]] = field(default_factory=list, repr=False, compare=False)
+    #: (stage, start event, end event) added to ``timings_ms`` by resolve()
+    _events: list[tuple[str, Any, Any]] = field(default_factory=list, repr=False, compare=False)
 
     def add_time(self, key: str, ms: float) -> None:
         """Add ``ms`` to stage ``key`` (a host-timed stage: nothing to wait for)."""
-        t = object.__getattribute__(self, "timings_ms")
-        t[key] = t.get(key, 0.0) + ms
+        self.timings_ms[key] = self.timings_ms.get(key, 0.0) + ms
 
     def add_events(self, key: str, start: Any, end: Any) -> None:
-        """Add the time between two recorded CUDA events to stage ``key`` at the first read of
-        ``timings_ms`` (after the forward: recording an event does not wait for the device)."""
-        object.__getattribute__(self, "__dict__").setdefault("_events", []).append((key, start, end))
+        """Add the time between two recorded CUDA events to stage ``key`` at :meth:`resolve`
+        (after the forward: recording an event does not wait for the device)."""
+        self._events.append((key, start, end))
 
     def take_timings(self, other: "CompressionStats") -> None:
         """Add ``other``'s stage times to these, its pending events still pending (no wait)."""
-        od = object.__getattribute__(other, "__dict__")
-        for key, ms in object.__getattribute__(other, "timings_ms").items():
+        for key, ms in other.timings_ms.items():
             self.add_time(key, ms)
-        for key, start, end in od.pop("_events", []):
-            self.add_events(key, start, end)
-
-    def _resolve_events(self) -> None:
-        events = object.__getattribute__(self, "__dict__").pop("_events", [])
-        if events:
-            events[-1][2].synchronize()  # the last recorded: every earlier one has completed too
-        for key, start, end in events:
-            self.add_time(key, float(start.elapsed_time(end)))
+        self._events.extend(other._events)
+        other._events = []
 
     def defer(self, name: str, value: Deferred) -> None:
-        """Set field ``name`` to ``value`` (a device tensor, or a function of some) at its first read."""
-        self._pending_list().append((name, None, value))
-        object.__setattr__(self, name, None)
+        """Set field ``name`` to ``value`` (a device tensor, or a function of some) at :meth:`resolve`."""
+        self._pending.append((name, None, value))
+        setattr(self, name, None)
 
     def append_layer(self, name: str, value: Sequence[int] | Tensor) -> None:
         """Append one layer's per-sample entry to the per-layer series ``name`` (host ints, or a
-        (B,) device tensor converted at the first read)."""
-        series = object.__getattribute__(self, name)
+        (B,) device tensor converted at :meth:`resolve`)."""
+        series = getattr(self, name)
         if isinstance(value, Tensor):
-            self._pending_list().append((name, len(series), value))
+            self._pending.append((name, len(series), value))
             series.append(None)
         else:
             series.append(list(value))
 
-    def _pending_list(self) -> list[tuple[str, int | None, Deferred]]:
-        d = object.__getattribute__(self, "__dict__")
-        return d.setdefault("_pending", [])
+    @property
+    def pending(self) -> bool:
+        """Whether some value still waits for :meth:`resolve`."""
+        return bool(self._pending or self._events)
 
-    def resolve(self) -> None:
-        """Convert every pending value: the tensors in one device-to-host transfer."""
-        pending = self._pending_list()
-        if not pending:
-            return
-        object.__getattribute__(self, "__dict__")["_pending"] = []
+    def resolve(self) -> "CompressionStats":
+        """Convert every pending value (the tensors in one device-to-host transfer, then the
+        CUDA events' times); returns these stats. Nothing pending: no device read."""
+        pending, self._pending = self._pending, []
         tensors = [v for _, _, v in pending if isinstance(v, Tensor)]
         flat = torch.cat([t.reshape(-1).to(torch.long) for t in tensors]).tolist() if tensors else []
         at = 0
@@ -264,11 +248,19 @@ class CompressionStats:
             else:
                 host = value()
             if slot is None:
-                object.__setattr__(self, name, host)
+                setattr(self, name, host)
             else:
-                object.__getattribute__(self, name)[slot] = host
+                getattr(self, name)[slot] = host
+        events, self._events = self._events, []
+        if events:
+            events[-1][2].synchronize()  # the last recorded: every earlier one has completed too
+        for key, start, end in events:
+            self.add_time(key, float(start.elapsed_time(end)))
+        return self
 
     def as_dict(self) -> dict[str, Any]:
+        """Every field as plain JSON-friendly values (resolved first)."""
+        self.resolve()
         return {
             "visual_in": self.visual_in,
             "visual_after_stage1": self.visual_after_stage1,
@@ -292,10 +284,6 @@ def _unflatten(flat: list[int], shape: tuple[int, ...]) -> Any:
     step = len(flat) // shape[0] if shape[0] else 0
     return [_unflatten(flat[i * step : (i + 1) * step], shape[1:]) for i in range(shape[0])]
 
-
-#: reading one of these (or ``as_dict``, or comparing) converts what is pending, all at once;
-#: a field with nothing pending reads without a transfer (methods append to some mid-forward)
-_LAZY_FIELDS = frozenset(f.name for f in fields(CompressionStats)) | {"as_dict"}
 
 
 class Compressor:

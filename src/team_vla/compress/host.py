@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-from team_vla.compress.base import Compressor
+from team_vla.compress.base import CompressionStats, Compressor
 from team_vla.compress.layout import check_buckets
 
 
@@ -25,6 +25,20 @@ class CompressorHost:
     num_backbone_layers: int  # a property of each model
     #: True if the forward can hand a method its 0-255 camera frames (``extras["frames"]``)
     passes_frames: bool = False
+
+    _last_stats: CompressionStats | None = None
+
+    @property
+    def last_stats(self) -> CompressionStats:
+        """The accounting of the last forward, resolved (its device values read, in one
+        transfer) here, when first read after the forward: the forward itself reads nothing."""
+        if self._last_stats is None:
+            self._last_stats = CompressionStats()
+        return self._last_stats.resolve()
+
+    @last_stats.setter
+    def last_stats(self, value: CompressionStats) -> None:
+        self._last_stats = value
 
     #: sequence widths the layer loop pads to (the prompt, and every sequence a method
     #: shortens), so that a compiled forward meets few shapes; None: no padding

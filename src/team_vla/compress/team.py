@@ -155,7 +155,7 @@ class TeamCompressor(Compressor):
         return out
 
     def _record_kept(self, layout: TokenLayout, keep: Tensor) -> None:
-        """``stats.kept_patches`` [sample][view] -> patch ids, listed when first read."""
+        """``stats.kept_patches`` [sample][view] -> patch ids, listed at ``stats.resolve()``."""
         kept, patches, views, num_views = keep & layout.visual, layout.patches, layout.views, layout.num_views
 
         def lists() -> list[list[list[int]]]:

@@ -297,7 +297,7 @@ class Engine:
         execute = observe_chunks(compressors, actions, shared)
         answers = []
         for i in range(len(requests)):
-            stats = self.model.last_stats if shared else compressors[i].stats
+            stats = self.model.last_stats if shared else compressors[i].stats.resolve()
             row = i if shared else 0
             s1, s2 = kept_tokens(stats, row)
             timings = dict(getattr(self.model.last_stats, "timings_ms", {}) or {})

@@ -185,14 +185,15 @@ class RowwiseCompressor(Compressor):
     def end(self, state: SequenceState) -> None:
         for c, r in zip(self.rows, split_rows(state)):
             c.end(r)
+        own = self.stats.resolve()  # the rows' counts are merged on the host
         merged = CompressionStats(
-            visual_in=self.stats.visual_in,
-            seq_len_per_layer=self.stats.seq_len_per_layer,
-            kv_len_per_layer=self.stats.kv_len_per_layer,
-            mlp_len_per_layer=self.stats.mlp_len_per_layer,
+            visual_in=own.visual_in,
+            seq_len_per_layer=own.seq_len_per_layer,
+            kv_len_per_layer=own.kv_len_per_layer,
+            mlp_len_per_layer=own.mlp_len_per_layer,
         )
-        merged.timings_ms = dict(self.stats.timings_ms)
-        reused = [c.stats.kv_reused_per_layer for c in self.rows]
+        merged.timings_ms = dict(own.timings_ms)
+        reused = [c.stats.resolve().kv_reused_per_layer for c in self.rows]
         if any(reused):  # [layer][sample]: each row's own count (0 where a row reuses nothing)
             depth = max(len(r) for r in reused)
             merged.kv_reused_per_layer = [

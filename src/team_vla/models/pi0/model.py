@@ -535,7 +535,7 @@ class Pi0(CompressorHost, TowerHost, nn.Module):
         # then meets one kind of tensor (a caller's ordinary tensor would recompile it)
         state = state.to(self.device, torch.float32, copy=True)
         noise = noise.to(self.device, torch.float32, copy=True)
-        with Timer(self.last_stats, "expert", self.device):
+        with Timer(self._last_stats, "expert", self.device):
             return euler_sample(lambda x, t: self.run_graph("denoise", self.denoise_step, cache, state, x, t),
                                 noise, steps, float64_grid=self.conventions.pipeline == "lerobot")
 

@@ -377,7 +377,7 @@ class SmolVLA(CompressorHost, TowerHost, nn.Module):
         self.begin_graphs()
         cache = self.run_prefix(images, image_masks, tokens, token_masks, state, instruction_mask)
         noise = noise.to(self.device, torch.float32, copy=True)
-        with Timer(self.last_stats, "expert", self.device):
+        with Timer(self._last_stats, "expert", self.device):
             return euler_sample(lambda x, t: self.run_graph("denoise", self.denoise_step, cache, x, t), noise, steps,
                                 float64_grid=True)
 
