@@ -2,7 +2,10 @@
 TEAM and every single-frame peer, measured side by side in one run, FLOPs-ideal beside each ratio.
 
 One model instance; only the compressor changes between configurations, which run in
-interleaved rounds (round 0 warms up) so machine noise hits all alike. The input is a LIBERO
+interleaved rounds (round 0 warms up) so machine noise hits all alike. On a shared CPU the
+wall time of one thread includes the time other processes held the core; the thread's own
+CPU time (``time.thread_time``, one thread) does not, so both are recorded and the ratios are
+given on each (per stage through forward hooks on the tower, the prefix and the expert). The input is a LIBERO
 query as LeRobot's pipeline builds it: two 256 x 256 frames (smooth synthetic content, as
 ``team-vla bench``), a real LIBERO instruction (17 words + the newline = 18 tokens, padded to
 48 as ``smolvla_base``'s processor does; the padding is dropped before layer 0, exactly), the
@@ -62,6 +65,32 @@ def configs(model: SmolVLA) -> dict[str, tuple[Any, bool]]:
     return out
 
 
+class CpuClock:
+    """The calling thread's CPU seconds inside the tower, the prefix and the expert of one
+    query (forward pre-hooks / hooks on those modules; the expert runs once per step)."""
+
+    def __init__(self, model: SmolVLA) -> None:
+        self.seconds: dict[str, float] = {}
+        self._start: dict[str, float] = {}
+        for part, module in (("vision", model.vision), ("prefix", model.prefix_lm), ("expert", model.expert)):
+            module.register_forward_pre_hook(self._enter(part))
+            module.register_forward_hook(self._leave(part))
+        self.reset()
+
+    def reset(self) -> None:
+        self.seconds = {"vision": 0.0, "prefix": 0.0, "expert": 0.0}
+
+    def _enter(self, part: str) -> Any:
+        def hook(module: Any, args: Any) -> None:
+            self._start[part] = time.thread_time()
+        return hook
+
+    def _leave(self, part: str) -> Any:
+        def hook(module: Any, args: Any, out: Any) -> None:
+            self.seconds[part] += time.thread_time() - self._start[part]
+        return hook
+
+
 def spread(values: list[float]) -> dict[str, float]:
     return {"min": min(values), "median": statistics.median(values), "max": max(values)}
 
@@ -82,18 +111,21 @@ def main() -> None:
           flush=True)
     frames, state = make_inputs()
     names = configs(model)
-    samples: dict[str, dict[str, list[float]]] = {n: {"prefix": [], "vision": [], "expert": [], "total": []} for n in names}
+    keys = ("prefix", "vision", "expert", "total", "cpu_vision", "cpu_prefix", "cpu_expert", "cpu_total")
+    samples: dict[str, dict[str, list[float]]] = {n: {k: [] for k in keys} for n in names}
     info: dict[str, dict[str, Any]] = {}
     load: list[dict[str, Any]] = []
     noise = torch.from_numpy(np.random.default_rng(1).standard_normal((1, cfg.chunk_size, cfg.max_action_dim))).float()
+    cpu = CpuClock(model)
     for rnd in range(args.repeats + 1):  # round 0 warms up and records the traces
         load.append({"round": rnd, "loadavg_1m_before": os.getloadavg()[0], "time": time.strftime("%H:%M:%S")})
         for name, (method, drop) in names.items():
             compress(model, method)
             model.config = cfg.with_(drop_masked_slots=drop)
-            t = time.perf_counter()
+            cpu.reset()
+            t, c = time.perf_counter(), time.thread_time()
             model.predict_action(frames, INSTRUCTION, state, noise=noise)
-            total = time.perf_counter() - t
+            total, cpu_total = time.perf_counter() - t, time.thread_time() - c
             st = model.last_stats
             ms = st.timings_ms
             if rnd == 0:
@@ -118,33 +150,47 @@ def main() -> None:
             samples[name]["prefix"].append(ms["prefix"] / 1e3)
             samples[name]["expert"].append(ms["expert"] / 1e3)
             samples[name]["total"].append(total)
-            print(f"round {rnd} {name:22s} tower {ms['vision']:7.0f} ms  prefix {ms['prefix']:7.0f} ms  expert "
-                  f"{ms['expert']:7.0f} ms  predict_action {total * 1e3:7.0f} ms", flush=True)
+            samples[name]["cpu_total"].append(cpu_total)
+            for part in ("vision", "prefix", "expert"):
+                samples[name][f"cpu_{part}"].append(cpu.seconds[part])
+            print(f"round {rnd} {name:22s} wall: tower {ms['vision']:6.0f} prefix {ms['prefix']:6.0f} expert "
+                  f"{ms['expert']:6.0f} all {total * 1e3:6.0f} ms | cpu: tower {cpu.seconds['vision'] * 1e3:6.0f} prefix "
+                  f"{cpu.seconds['prefix'] * 1e3:6.0f} expert {cpu.seconds['expert'] * 1e3:6.0f} all {cpu_total * 1e3:6.0f} ms",
+                  flush=True)
     compress(model, Compressor())
     model.config = cfg
     base = samples["full"]
     rows: dict[str, Any] = {}
-    print(f"\n{'config':22s} {'e2e ms':>8s} {'prefix ms':>9s} {'e2e x':>6s} {'ideal':>6s} {'prefix x':>8s} {'ideal':>6s} "
-          f"{'tokens L0/L15':>13s}")
+
+    def paired(name: str, key: str, other: str | None = None) -> list[float]:
+        s = samples[name]
+        num = [a + b for a, b in zip(base[key], base[other])] if other else base[key]
+        den = [a + b for a, b in zip(s[key], s[other])] if other else s[key]
+        return [a / b for a, b in zip(num, den)]
+
+    print(f"\n{'config':22s} {'cpu ms':>7s} {'e2e x':>6s} {'ideal':>6s} {'pre+exp x':>9s} {'ideal':>6s} {'prefix x':>8s} "
+          f"{'ideal':>6s} {'wall e2e x':>10s} {'tokens L0/L15':>13s}")
     for name, s in samples.items():
-        e2e = [b / v for b, v in zip(base["total"], s["total"])]
-        pre = [b / v for b, v in zip(base["prefix"], s["prefix"])]
         fl, fb = info[name]["flops"], info["full"]["flops"]
         rows[name] = {
-            "predict_action_ms_median": statistics.median(s["total"]) * 1e3,
-            "prefix_ms_median": statistics.median(s["prefix"]) * 1e3,
-            "tower_ms_median": statistics.median(s["vision"]) * 1e3,
-            "expert_ms_median": statistics.median(s["expert"]) * 1e3,
-            "speedup_e2e": statistics.median(e2e), "speedup_e2e_per_round": spread(e2e),
-            "speedup_prefix": statistics.median(pre), "speedup_prefix_per_round": spread(pre),
+            "cpu_ms_median": {k[4:]: statistics.median(s[k]) * 1e3 for k in keys if k.startswith("cpu_")},
+            "wall_ms_median": {k: statistics.median(s[k]) * 1e3 for k in ("vision", "prefix", "expert", "total")},
+            "speedup_cpu_e2e": statistics.median(paired(name, "cpu_total")),
+            "speedup_cpu_prefix_plus_expert": statistics.median(paired(name, "cpu_prefix", "cpu_expert")),
+            "speedup_cpu_prefix": statistics.median(paired(name, "cpu_prefix")),
+            "speedup_wall_e2e": statistics.median(paired(name, "total")),
+            "speedup_wall_prefix": statistics.median(paired(name, "prefix")),
+            "per_round": {k: spread(paired(name, k)) for k in ("cpu_total", "cpu_prefix", "total", "prefix")},
             "flops_ideal_e2e": fb["total"] / fl["total"],
             "flops_ideal_prefix_plus_expert": (fb["prefix"] + fb["expert"]) / (fl["prefix"] + fl["expert"]),
             "flops_ideal_prefix": fb["prefix"] / fl["prefix"],
             **info[name], "samples_s": s,
         }
         r, lens = rows[name], info[name]["seq_len_per_layer"]
-        print(f"{name:22s} {r['predict_action_ms_median']:8.0f} {r['prefix_ms_median']:9.0f} {r['speedup_e2e']:6.2f} "
-              f"{r['flops_ideal_e2e']:6.2f} {r['speedup_prefix']:8.2f} {r['flops_ideal_prefix']:6.2f} {lens[0]:>6d}/{lens[-1]:<6d}")
+        print(f"{name:22s} {r['cpu_ms_median']['total']:7.0f} {r['speedup_cpu_e2e']:6.2f} {r['flops_ideal_e2e']:6.2f} "
+              f"{r['speedup_cpu_prefix_plus_expert']:9.2f} {r['flops_ideal_prefix_plus_expert']:6.2f} "
+              f"{r['speedup_cpu_prefix']:8.2f} {r['flops_ideal_prefix']:6.2f} {r['speedup_wall_e2e']:10.2f} "
+              f"{lens[0]:>6d}/{lens[-1]:<6d}")
     print("load average (1 min) before each round:", [round(x["loadavg_1m_before"], 2) for x in load])
     write_json(args.json, {"benchmark": "smolvla_speedup", "config": args.config, "dtype": "float32",
                            "repeats": args.repeats, "params": n_params, "instruction": INSTRUCTION, "results": rows,

@@ -1,6 +1,6 @@
 """The model families, one registry entry each, and the one way to build a policy of any.
 
-``team_vla.families.available()`` lists them (``oft``, ``openvla``, ``pi0``, ``pi05``);
+``team_vla.families.available()`` lists them (``oft``, ``openvla``, ``pi0``, ``pi05``, ``smolvla``);
 ``get(name)`` is one :class:`Family`; ``build_policy(PolicySpec(...))`` makes a policy of
 any of them. Every surface (``eval``, ``serve``, ``bench``, ``viz``, ``ablate``) reads what
 is particular to a family from its entry, so each family works on each surface.
@@ -39,7 +39,7 @@ Nothing else changes: the README's families x surfaces table
 
 from __future__ import annotations
 
-from team_vla.families import prismatic, pi0  # noqa: F401, I001  (registration order = listing order)
+from team_vla.families import prismatic, pi0, smolvla  # noqa: F401, I001  (registration order = listing order)
 from team_vla.families.build import build_policy
 from team_vla.families.registry import Family, family_of_random_model, lookup, random_model_names, register, registered
 from team_vla.families.spec import PolicySpec
