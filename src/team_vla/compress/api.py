@@ -15,11 +15,10 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Protocol, Union
 
 from team_vla.compress.base import Compressor
-from team_vla.compress.team import TeamCompressor
 from team_vla.compress.towers import TowerSpec, compress_towers
-from team_vla.config import TeamConfig
 
-MethodSpec = Union[TeamConfig, str, Compressor, None, Any]
+#: a registered name, a preset name, an options object, a ready compressor, or None
+MethodSpec = Union[str, Compressor, None, Any]
 
 
 class Compressible(Protocol):
@@ -39,6 +38,14 @@ class MethodEntry:
     options: type | None  # a frozen dataclass; None for a method without options
     build: Callable[[Any], Compressor]
     summary: str
+    #: ``preset(name, **overrides) -> options``: the method's named presets (TEAM: the paper's
+    #: per-suite values), taken as ``preset=`` among its options; None: it has none
+    preset: Callable[..., Any] | None = None
+    #: the names ``preset`` takes (a preset name alone also names the method: "libero_goal")
+    preset_names: tuple[str, ...] = ()
+    #: where the method's stage 2 cuts, for pricing a run from its two stored counts:
+    #: (the option naming the layer, offset: the first layer that sees the cut is layer + offset)
+    cut_layer: tuple[str, int] | None = None
 
     def defaults(self) -> dict[str, Any]:
         if self.options is None:
@@ -56,11 +63,17 @@ _REGISTRY: dict[str, MethodEntry] = {}
 _LOADED = False
 
 
-def register_method(name: str, options: type | None, build: Callable[[Any], Compressor], summary: str) -> None:
-    """Make ``name`` available to :func:`compress`, the CLI and ``team_vla.methods.available()``."""
+def register_method(
+    name: str, options: type | None, build: Callable[[Any], Compressor], summary: str, *,
+    preset: Callable[..., Any] | None = None, preset_names: tuple[str, ...] = (), cut_layer: tuple[str, int] | None = None,
+) -> None:
+    """Make ``name`` available to :func:`compress`, the CLI and ``team_vla.methods.available()``
+    (``preset``, ``preset_names``, ``cut_layer``: see :class:`MethodEntry`)."""
     if name in _REGISTRY and _REGISTRY[name].build is not build:
         raise ValueError(f"a method named {name!r} is already registered")
-    _REGISTRY[name] = MethodEntry(name, options, build, summary)
+    if bool(preset) != bool(preset_names):
+        raise ValueError(f"method {name!r}: preset and preset_names come together")
+    _REGISTRY[name] = MethodEntry(name, options, build, summary, preset, tuple(preset_names), cut_layer)
 
 
 def registry() -> dict[str, MethodEntry]:
@@ -72,13 +85,21 @@ def registry() -> dict[str, MethodEntry]:
     return dict(_REGISTRY)
 
 
+def preset_owner(name: str) -> MethodEntry | None:
+    """The registered method one of whose presets is called ``name`` (None: no such preset)."""
+    for entry in registry().values():
+        if name in entry.preset_names:
+            return entry
+    return None
+
+
 def _entry(name: str) -> MethodEntry:
     methods = registry()
     if name not in methods:
-        presets = ", ".join(TeamConfig.preset_names())
+        presets = ", ".join(p for e in methods.values() for p in e.preset_names)
         raise ValueError(
             f"unknown method {name!r}; registered methods: {', '.join(methods)}; "
-            f"or a TEAM preset name (preset must be one of {presets})"
+            f"or a preset name (preset must be one of {presets})"
         )
     return methods[name]
 
@@ -86,24 +107,26 @@ def _entry(name: str) -> MethodEntry:
 def make_options(name: str, **options: Any) -> Any:
     """The validated options object of method ``name`` (``None`` for option-less methods).
 
-    TEAM also takes ``preset=`` (a suite name): its values, then the other options on top.
+    A method with presets (TEAM) also takes ``preset=`` (a suite name): its values, then the
+    other options on top.
     """
     entry = _entry(name)
     if entry.options is None:
         if options:
             raise ValueError(f"method {name!r} takes no options, got {sorted(options)}")
         return None
-    preset = options.pop("preset", None) if entry.options is TeamConfig else None
+    preset = options.pop("preset", None) if entry.preset is not None else None
     known = {f.name for f in dataclasses.fields(entry.options)}
     unknown = sorted(set(options) - known)
     if unknown:
-        extra = ["preset"] if entry.options is TeamConfig else []
+        extra = ["preset"] if entry.preset is not None else []
         raise ValueError(
             f"unknown option(s) {unknown} for method {name!r}; valid options: {', '.join(sorted(known) + extra)}"
         )
     options = {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()}
     if preset is not None:
-        return TeamConfig.preset(preset, **options)
+        assert entry.preset is not None
+        return entry.preset(preset, **options)
     return entry.options(**options)
 
 
@@ -115,8 +138,8 @@ def _entry_for_options(options: Any) -> MethodEntry | None:
 
 
 def make_compressor(method: MethodSpec, **options: Any) -> Compressor:
-    """A compressor from a method name (+ options), a TEAM preset name, a TeamConfig or other
-    registered options object, a ready compressor, or None (identity)."""
+    """A compressor from a method name (+ options), a method's preset name, a registered
+    options object (TeamConfig, FastVOptions, ...), a ready compressor, or None (identity)."""
     if method is None:
         if options:
             raise ValueError(f"options {sorted(options)} need a method name")
@@ -125,18 +148,17 @@ def make_compressor(method: MethodSpec, **options: Any) -> Compressor:
         if options:
             raise ValueError("options cannot be combined with a ready Compressor")
         return method
-    if isinstance(method, TeamConfig):
-        return TeamCompressor(method.replace(**options) if options else method)
     if isinstance(method, str):
-        if method in TeamConfig.preset_names() and method not in registry():
-            return TeamCompressor(TeamConfig.preset(method, **options))
+        owner = preset_owner(method) if method not in registry() else None
+        if owner is not None and owner.preset is not None:
+            return owner.build(owner.preset(method, **options))
         entry = _entry(method)
         return entry.build(make_options(method, **options))
     entry = _entry_for_options(method)
     if entry is not None:
         return entry.build(method.replace(**options) if options else method)
     raise ValueError(
-        "method must be a method name, a TEAM preset name, an options object (TeamConfig, FastVOptions, ...), "
+        "method must be a method name, a preset name, an options object (TeamConfig, FastVOptions, ...), "
         f"a Compressor or None; got {type(method).__name__}"
     )
 
@@ -167,10 +189,12 @@ def compress(model: Compressible, method: MethodSpec, *, towers: TowerSpec = Non
     any :class:`Compressor`, or ``None`` to detach. The method is checked against the model
     (e.g. layer indices below the backbone's depth) before it is attached.
     """
-    if hasattr(model, "team_preset") and isinstance(method, str):  # a model with its own merge layer (pi0: 9 of 18)
-        preset = method if method in TeamConfig.preset_names() else options.pop("preset", None) if method == "team" else None
+    if isinstance(method, str):  # a model with its own values of a method's preset (pi0: TEAM merges at 9 of 18)
+        owner = registry().get(method) or preset_owner(method)
+        hook = getattr(model, f"{owner.name}_preset", None) if owner is not None and owner.preset else None
+        preset = None if hook is None else method if method in owner.preset_names else options.pop("preset", None)
         if preset is not None:
-            method, options = model.team_preset(preset).replace(**options), {}
+            method, options = hook(preset).replace(**options), {}
     compressor = make_compressor(method, **options)
     compressor.check_model(backbone_depth(model))
     compress_towers(model, towers)  # checked against the towers before anything is attached

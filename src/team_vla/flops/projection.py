@@ -29,9 +29,6 @@ from team_vla.flops.oft import team_method_flops, trace_flops
 
 #: decoder layers of the 7B backbone the published layer indices refer to
 SEVEN_B_DEPTH = 32
-#: methods whose stage 2 is one cut before a layer: option naming that layer, offset
-_CUT_LAYER: dict[str, tuple[str, int]] = {"team": ("merge_layer", 0), "fastv": ("score_layer", 1),
-                                         "efficientvla": ("score_layer", 1)}
 _STAGE1_ONLY = ("none", "random", "uniform")
 
 
@@ -71,9 +68,12 @@ def visual_schedule(
         raise ValueError(f"run_depth must be >= 1, got {run_depth}")
     if method in _STAGE1_ONLY:
         return [kept_stage1] * SEVEN_B_DEPTH
-    if method not in _CUT_LAYER:
+    from team_vla.compress.api import registry
+
+    entry = registry().get(method)
+    if entry is None or entry.cut_layer is None:  # its stage 2 is no one cut (or no method we know)
         return None
-    option, offset = _CUT_LAYER[method]
+    option, offset = entry.cut_layer
     if method == "team" and config.get("merge_budget") is None:
         return [kept_stage1] * SEVEN_B_DEPTH
     if not isinstance(config.get(option), int):

@@ -47,7 +47,7 @@ def available() -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for name, entry in registry().items():
         options = entry.defaults()
-        if name == "team":
+        if entry.preset is not None:
             options = {"preset": None, **options}
         out[name] = {"summary": entry.summary, "options": options}
     return out

@@ -220,4 +220,5 @@ class EfficientVLACompressor(Compressor):
 register_method(
     "efficientvla", EfficientVLAOptions, EfficientVLACompressor,
     "task-relevant + diverse visual tokens after score_layer; optional skip_layers from a calibration",
+    cut_layer=("score_layer", 1),
 )

@@ -126,4 +126,5 @@ def prune_by_scores(state: SequenceState, scores: Tensor, keep: int, per_view: b
 register_method(
     "fastv", FastVOptions, FastVCompressor,
     "drop the least-attended visual tokens after score_layer (attention of that one layer)",
+    cut_layer=("score_layer", 1),
 )

@@ -13,5 +13,8 @@ register_method(
     TeamCompressor,
     "TEAM: text-anchored expansion + context before layer 0, soft bipartite merge to M at merge_layer "
     "(options: TeamConfig fields, or preset=<suite> plus overrides)",
+    preset=TeamConfig.preset,
+    preset_names=tuple(TeamConfig.preset_names()),
+    cut_layer=("merge_layer", 0),
 )
 register_method("none", None, lambda _options: Compressor(), "no compression (the plain model)")
