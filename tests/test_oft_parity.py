@@ -38,16 +38,17 @@ def _check_case(model: OpenVLAOFT, g: dict[str, torch.Tensor]) -> None:
     # differ from the official summation order by a few ulps of the sum.
     sums = out.inputs_embeds[0].sum(-1)
     torch.testing.assert_close(sums, g["inputs_embeds_row_sums"], rtol=1e-4, atol=5e-4)
-    assert bool((out.inputs_embeds[0, 549:605] == 0).all())
-    # integer facts: sequence length, read-out span, counts
+    # integer facts (the case's own): sequence length, read-out span, counts
+    n, readout = int(g["multimodal_seq_len"][0]), model.config.num_readout  # chunk x action_dim
+    assert bool((out.inputs_embeds[0, n - 1 - readout : n - 1] == 0).all())  # the placeholders before the stop token
     layout = out.layout
-    assert layout.seq_len == int(g["multimodal_seq_len"][0]) == 606
+    assert layout.seq_len == n
     start = int(g["readout_start"][0])
-    assert torch.nonzero(layout.readout[0]).flatten().tolist() == list(range(start, start + 56))
+    assert torch.nonzero(layout.readout[0]).flatten().tolist() == list(range(start, start + readout))
     assert int(layout.count(Role.VISUAL, Role.PROPRIO)[0]) == int(g["num_patches_incl_proprio"][0])
     n_prompt = int(layout.count(Role.TEMPLATE, Role.INSTRUCTION)[0])
     assert n_prompt == int(g["num_prompt_tokens"][0])
-    assert model.last_stats.seq_len_per_layer == [[606]] * model.config.text.num_hidden_layers
+    assert model.last_stats.seq_len_per_layer == [[n]] * model.config.text.num_hidden_layers
     assert set(model.last_stats.timings_ms) >= {"vision", "projector", "backbone", "head"}
 
 

@@ -22,7 +22,6 @@ from team_vla.eval.protocol import gripper_transform
 
 TOL = dict(rtol=1e-4, atol=1e-4)
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # golden README: 1 vs 2 threads differ by <= 4.8e-6
-KEY = "libero_spatial_no_noops"
 
 
 def _golden(golden: Path, case: str) -> dict[str, torch.Tensor]:
@@ -38,7 +37,8 @@ def _check_case(model: OpenVLA, g: dict[str, torch.Tensor], golden_cfg: dict) ->
     assert torch.equal(torch.cat([prompt, out.generated_ids], dim=1), g["sequences"])
     assert np.array_equal(out.bins[0], g["bin_indices"].numpy())
     ids = out.generated_ids[0]
-    assert torch.equal(((ids >= 31744) & (ids <= 31999)).long(), g["in_action_range"])
+    vocab, bins = model.config.token_vocab_size, model.config.n_action_bins  # the action tokens: the last bins ids
+    assert torch.equal(((ids >= vocab - bins) & (ids < vocab)).long(), g["in_action_range"])
     torch.testing.assert_close(out.step_logits[0], g["step_logits"], **TOL)
     torch.testing.assert_close(out.step_hidden_states[0], g["step_last_hidden_states"], **TOL)
     torch.testing.assert_close(out.prefill_final_hidden_states, g["prefill_final_hidden_states"], **TOL)
@@ -47,13 +47,13 @@ def _check_case(model: OpenVLA, g: dict[str, torch.Tensor], golden_cfg: dict) ->
         torch.testing.assert_close(out.vision_features, g["vision_features"], **TOL)
     else:
         torch.testing.assert_close(out.vision_features[:, ::16], g["vision_features_every16"], **TOL)
-    assert out.prefill_lengths == [int(g["multimodal_seq_len"][0])] == [291]
+    assert out.prefill_lengths == [int(g["multimodal_seq_len"][0])] == [golden_cfg["sequence_layout"]["prefill_len"]]
     torch.testing.assert_close(out.inputs_embeds[0].sum(-1), g["inputs_embeds_row_sums"], rtol=1e-4, atol=5e-4)
     top2 = out.step_logits[0].topk(2, dim=-1).values
     torch.testing.assert_close(top2[:, 0] - top2[:, 1], g["step_top2_margin"], **TOL)
     # actions: same ids -> exact in float64
     np.testing.assert_array_equal(out.normalized_actions[0], g["normalized_actions"].numpy())
-    actions = model.unnormalize_actions(out.normalized_actions[0], KEY)
+    actions = model.unnormalize_actions(out.normalized_actions[0], golden_cfg["unnorm_key"])
     np.testing.assert_allclose(actions, g["actions"].numpy(), rtol=0, atol=1e-12)
     np.testing.assert_allclose(gripper_transform(actions), g["env_action"].numpy(), rtol=0, atol=1e-12)
     assert golden_cfg["checks"]["generated_ids"] == out.generated_ids[0].tolist()
@@ -119,12 +119,13 @@ def test_openvla_parity_detokenisation_probes(small_model: OpenVLA, openvla_gold
     """Fixed ids through the official de-tokenisation + un-normalisation + gripper post-processing."""
     model = small_model
     g = _golden(openvla_golden_dir, "small")
+    key = json.loads((openvla_golden_dir / "config_small.json").read_text())["unnorm_key"]
     from team_vla.models.openvla.tokens import detokenize
 
     bins, normalized = detokenize(g["detok_probe_ids"].numpy(), model.config.token_vocab_size, model.config.n_action_bins)
     np.testing.assert_array_equal(bins, g["detok_probe_bin_indices"].numpy())
     np.testing.assert_array_equal(normalized, g["detok_probe_normalized_actions"].numpy())
-    actions = model.unnormalize_actions(normalized, KEY)
+    actions = model.unnormalize_actions(normalized, key)
     np.testing.assert_allclose(actions, g["detok_probe_actions"].numpy(), rtol=0, atol=1e-12)
     env = np.stack([gripper_transform(a) for a in actions])
     np.testing.assert_allclose(env, g["detok_probe_env_actions"].numpy(), rtol=0, atol=1e-12)

@@ -10,6 +10,7 @@ L2 <= 1e-4 for float tensors; token ids, masks and prompt strings exactly.
 from __future__ import annotations
 
 import json
+import re
 import warnings
 from pathlib import Path
 
@@ -69,7 +70,7 @@ def test_lerobot_golden_case_end_to_end(loaded, case: str) -> None:
     g, m = loaded(case)
     t = g.tensors
     images, masks, norm, tokens, token_masks, instr = model_inputs(g, m)
-    assert masks.tolist() == [[True, True]] and t["model_img_masks"].tolist() == [1, 1]  # no masked third view
+    assert masks[0].tolist() == t["model_img_masks"].bool().tolist()  # the views the case has, none masked wrongly
     assert_golden(images[0], t["model_images"], f"{case} model images")
     assert_golden(torch.from_numpy(norm[:, :8]), t["pre.observation.state"], f"{case} normalised state")
     assert torch.equal(tokens, t["pre.observation.language.tokens"])
@@ -114,37 +115,41 @@ def test_lerobot_intermediates_and_time_grid(loaded, case: str) -> None:
 
 def test_relative_actions_follow_use_relative_actions(loaded) -> None:
     """use_relative_actions False: the model's raw (un-normalised) actions are executed; True
-    (0.6.1, same weights and inputs): the raw state is added to the dims not excluded
-    (gripper excluded by name)."""
+    (0.6.1): the raw state is added to the dims the case's relative mask keeps (gripper
+    excluded by name). Each case is checked on its own raw chunk and state."""
     (ga, ma), (gr, mr) = loaded("lerobot_pi0_abs"), loaded("lerobot_pi0_rel")
     assert not ma.conventions.delta_actions and mr.conventions.delta_actions
-    assert mr.conventions.delta_mask == (True,) * 6 + (False,)
-    raw_chunk = ga.tensors["sample_actions_out"]
-    executed = ma.norm_stats.unnormalize_actions(raw_chunk.numpy())[0]
+    mask = tuple(gr.meta["relative_mask"])
+    assert mr.conventions.delta_mask == mask
+    executed = ma.norm_stats.unnormalize_actions(ga.tensors["sample_actions_out"].numpy())[0]
     assert_golden(torch.from_numpy(executed), ga.tensors["actions_postprocessed"][0], "abs = un-normalised raw")
-    state = ga.raw_state().astype(np.float32)
-    shifted = executed.astype(np.float32) + state[:7] * np.array([1, 1, 1, 1, 1, 1, 0], np.float32)
-    assert_golden(torch.from_numpy(shifted), gr.tensors["actions_postprocessed"][0], "rel = raw + state[:6]")
-    assert np.abs(gr.tensors["actions_postprocessed"][0].numpy() - executed).max() > 0.5  # the state matters
+    raw = mr.norm_stats.unnormalize_actions(gr.tensors["sample_actions_out"].numpy())[0].astype(np.float32)
+    dims = len(mask)
+    shift = gr.raw_state().astype(np.float32)[:dims] * np.array(mask, np.float32)
+    assert np.abs(shift).max() > 0, "the case's state is zero on its relative dims: it cannot tell rel from abs"
+    assert_golden(torch.from_numpy(raw + shift), gr.tensors["actions_postprocessed"][0], "rel = raw + masked state")
 
 
 def test_pi05_prompt_strings_and_bins(loaded) -> None:
     """LeRobot 0.4.4 writes the state padded to 32 (24 x bin 128), 0.5+ the 8 real numbers; the
     string, the bins and the ids through the golden's SentencePiece model are exact."""
-    for case, dims in (("lerobot_pi05", 32), ("lerobot061_pi05", 8)):
+    for case in ("lerobot_pi05", "lerobot061_pi05"):
         g, m = loaded(case)
+        seen = g.meta["prompt_seen_by_tokenizer"][0]
+        dims = len(re.search(r"State: ([\d ]+);", seen).group(1).split())  # the numbers the golden's prompt holds
+        task = re.match(r"Task: (.*), State: ", seen).group(1)  # the task text as LeRobot cleaned it
         assert m.conventions.state_in_prompt and m.conventions.prompt_state_dims == dims
         norm = m.norm_stats.normalize_state(g.raw_state()[None], 32)
         bins = state_bins(norm[:, :dims])[0].tolist()
         assert len(bins) == dims and (dims == 8 or bins[8:] == [128] * 24)
         prompt, (lo, hi) = format_prompt(g.meta["instruction"], "state", bins)
         assert [prompt] == g.meta["prompt_seen_by_tokenizer"]
-        assert prompt[lo:hi] == g.meta["instruction"]
+        assert prompt[lo:hi] == task
         tokens, masks, instr = m.tokenizer.encode([g.meta["instruction"]], style="state", bins=[bins])
         assert torch.equal(tokens, g.tensors["pre.observation.language.tokens"])
-        assert int(masks.sum()) == {32: 153, 8: 57}[dims]  # the README's valid-token counts
+        assert int(masks.sum()) == int(g.tensors["pre.observation.language.attention_mask"].sum())
         text_ids = tokens[0][instr[0]].tolist()
-        assert m.tokenizer._sp.decode(text_ids).strip() == g.meta["instruction"]
+        assert m.tokenizer._sp.decode(text_ids).strip() == task
 
 
 def test_pi0_prompt_is_uncleaned_task_plus_newline(loaded) -> None:
