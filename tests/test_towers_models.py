@@ -65,19 +65,19 @@ def test_no_op_towers_are_todays_forward_bit_for_bit(oft, openvla, pi0, towers) 
         (oft[0], oft[1], _oft_run, ("normalized_actions", "vision_features", "final_hidden_states")),
         (openvla[0], openvla[1], _openvla_run, ("generated_ids", "step_logits", "vision_features")),
     ):
-        team_vla.compress(model, None)
+        team_vla.compress(model, None, towers=None)
         want = run(model, inputs)
         team_vla.compress(model, None, towers=towers)
         got = run(model, inputs)
-        team_vla.compress(model, None)
+        team_vla.compress(model, None, towers=None)
         for f in fields:
             assert torch.equal(getattr(want, f), getattr(got, f)), (type(model).__name__, f)
     model, inputs, _ = pi0  # varied camera masks: SigLIP runs on the valid views only
-    team_vla.compress(model, None)
+    team_vla.compress(model, None, towers=None)
     want = model.sample_actions(**inputs)
     team_vla.compress(model, None, towers=towers)
     got = model.sample_actions(**inputs)
-    team_vla.compress(model, None)
+    team_vla.compress(model, None, towers=None)
     assert torch.equal(want, got)
 
 
@@ -92,7 +92,7 @@ def test_oft_batch_of_three_equals_three_singles_and_is_deterministic(oft, tower
         one = _oft_run(model, single(inputs, b))
         torch.testing.assert_close(one.vision_features[0], batched.vision_features[b], **TOL)
         torch.testing.assert_close(one.normalized_actions[0], batched.normalized_actions[b], **TOL)
-    team_vla.compress(model, None)
+    team_vla.compress(model, None, towers=None)
     assert torch.equal(batched.normalized_actions, again.normalized_actions)
     assert batched.vision_features.shape == (3, 512, model.vision_backbone.embed_dim)  # the grid is kept
     # what ran is what the FLOPs models count (one image's lengths are every image's)
@@ -111,7 +111,7 @@ def test_oft_merged_groups_carry_one_feature(oft) -> None:
     team_vla.compress(model, None, towers=("tome", {"r": 16}))
     out = _oft_run(model, single(inputs, 0))
     groups = model.tower_method.groups
-    team_vla.compress(model, None)
+    team_vla.compress(model, None, towers=None)
     d0 = model.vision_backbone.featurizer.embed_dim
     for name, part in (("featurizer", out.vision_features[0, :256, :d0]), ("fused_featurizer", out.vision_features[0, :256, d0:])):
         prefix = 5 if name == "featurizer" else 0
@@ -139,7 +139,7 @@ def test_pi0_batch_of_three_equals_three_singles(pi0, towers) -> None:
         singles += model.last_stats.kept_patches
     assert singles == kept
     assert_batch_equals_singles(model, inputs)
-    team_vla.compress(model, None)
+    team_vla.compress(model, None, towers=None)
     assert torch.equal(batched, again)
     assert not torch.allclose(batched, model.sample_actions(**inputs))  # the towers changed something
     assert stats == {"attn": [a for a, _ in planned], "mlp": [m for _, m in planned]}
@@ -152,7 +152,9 @@ def test_compressed_restores_both_stages(oft) -> None:
     with team_vla.compressed(model, "uniform", keep=100, towers="tomesd"):
         assert model.tower_method.name == "tomesd"
     assert model.tower_method is before
-    team_vla.compress(model, None)
+    team_vla.compress(model, "uniform", keep=100)  # towers left out: the tower stage stays
+    assert model.tower_method is before
+    team_vla.compress(model, None, towers=None)
     assert model.tower_method is None
 
 
@@ -165,7 +167,7 @@ def test_compressed_restores_both_stages(oft) -> None:
 )
 def test_bad_towers_name_the_problem(oft, towers, match: str) -> None:
     model, _ = oft
-    team_vla.compress(model, None)
+    team_vla.compress(model, None, towers=None)
     with pytest.raises(ValueError, match=match):
         team_vla.compress(model, "team", merge_layer=1, towers=towers)
     assert model.tower_method is None
@@ -178,7 +180,7 @@ def test_a_model_without_towers_refuses_a_tower_method() -> None:
 
     with pytest.raises(ValueError, match="NoTowers does not support tower methods"):
         team_vla.compress(NoTowers(), None, towers="tome")
-    team_vla.compress(NoTowers(), None)  # towers=None asks nothing of it
+    team_vla.compress(NoTowers(), None, towers=None)  # towers=None asks nothing of it
 
 
 def test_smolvla_no_op_towers_bit_for_bit_and_batch_equals_singles() -> None:
@@ -199,7 +201,7 @@ def test_smolvla_no_op_towers_bit_for_bit_and_batch_equals_singles() -> None:
     for b in range(3):
         one = model.sample_actions(**{k: v[b : b + 1] for k, v in x.items()}, num_steps=2)
         torch.testing.assert_close(one[0], batched[b], rtol=1e-5, atol=1e-5)
-    team_vla.compress(model, None)
+    team_vla.compress(model, None, towers=None)
     assert stats == {"attn": [a for a, _ in planned], "mlp": [m for _, m in planned]}
     assert stats["mlp"][-1] < stats["attn"][0]
     assert not torch.equal(batched, want)

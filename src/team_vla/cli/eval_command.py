@@ -9,7 +9,7 @@ from typing import Any
 from team_vla.cli.common import DEFAULT_DB, PROG, CliError, add_compile_argument, check_device, check_method_args
 from team_vla.cli.common import int_in, log, parse_buckets
 from team_vla.cli.common import parse_shard, parse_tasks
-from team_vla.cli.model_args import add_family_argument, policy_spec, random_model_help
+from team_vla.cli.model_args import add_family_argument, add_towers_argument, policy_spec, random_model_help
 from team_vla.eval.protocol import DEFAULT_SEED, NUM_INIT_STATES, SUITES
 
 
@@ -48,6 +48,7 @@ def register(sub: Any) -> None:
         help="a method option, repeatable, e.g. --option keep=196 --option layers=2,6,15 (JSON values work too)",
     )
     ev.add_argument("--preset", default=None, help="TEAM preset (default: the suite's own); --method team only")
+    add_towers_argument(ev)
     ev.add_argument("--tasks", default="all", help="task ids: 'all' (default), '0,3', '2-5'")
     ev.add_argument("--trials", type=int, default=NUM_INIT_STATES, help=f"trials per task, 1..{NUM_INIT_STATES}")
     ev.add_argument("--shard", default="0/1", help="run shard i of n (0-based), e.g. 1/4 (default 0/1)")

@@ -17,6 +17,8 @@ def check_eval_server_args(args: Any) -> None:
         raise CliError("--preset does not apply with --server: the server's method and preset are used (GET /info)")
     if getattr(args, "option", None):
         raise CliError("--option does not apply with --server: the server's method options are used (GET /info)")
+    if getattr(args, "towers", None):
+        raise CliError("--towers does not apply with --server: start the server with 'team-vla serve --towers ...'")
     if args.dtype is not None:
         raise CliError("--dtype does not apply with --server: the server's dtype is used")
     if args.device != "cpu":

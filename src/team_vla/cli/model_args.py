@@ -86,6 +86,25 @@ def _refuse_flags(args: argparse.Namespace, entry: Any, given: Mapping[str, Any]
                        f"{' / '.join(f.name for f in owners)}, or --random-model {random}), not to {entry.title}")
 
 
+def add_towers_argument(parser: argparse.ArgumentParser) -> None:
+    """``--towers NAME[:KEY=VALUE...]``: the tower stage (docs/towers.md)."""
+    parser.add_argument("--towers", default=None, metavar="SPEC",
+                        help="a tower method merging tokens inside the vision towers, composed with --method "
+                        "(docs/towers.md): NAME or NAME:KEY=VALUE[:KEY=VALUE...], e.g. tome:r=10,-1")
+
+
+def _towers(args: argparse.Namespace) -> Any:
+    text = getattr(args, "towers", None)
+    if not text:
+        return None
+    from team_vla.cli.towers_arg import parse_towers
+
+    try:
+        return parse_towers(text)
+    except ValueError as e:
+        raise CliError(f"--towers: {e}") from None
+
+
 def policy_spec(args: argparse.Namespace, suite: str, options: Mapping[str, Any] | None = None,
                 method: str | None = None) -> Any:
     """The :class:`~team_vla.families.PolicySpec` the model flags describe (``options``: the
@@ -105,6 +124,7 @@ def policy_spec(args: argparse.Namespace, suite: str, options: Mapping[str, Any]
             family=entry.name, suite=suite, method=method or args.method, preset=getattr(args, "preset", None),
             options=dict(options or {}), dtype=getattr(args, "dtype", None), device=getattr(args, "device", "cpu"),
             compile=getattr(args, "compile", None), buckets=parse_buckets(args), model_seed=0,
+            towers=_towers(args),
             **{k: v for k, v in given.items() if v not in (None, {})},
         )
     except ValueError as e:

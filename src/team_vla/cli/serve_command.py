@@ -27,7 +27,7 @@ def register(sub: Any) -> None:
     model.add_argument("--checkpoint", metavar="DIR",
                        help="folder of an OpenVLA-OFT LIBERO checkpoint, or of an original OpenVLA one with "
                        "--model openvla (read-only)")
-    from team_vla.cli.model_args import add_family_argument, random_model_help
+    from team_vla.cli.model_args import add_family_argument, add_towers_argument, random_model_help
 
     model.add_argument("--random-model", metavar="NAME", help=random_model_help())
     add_family_argument(p)
@@ -36,6 +36,7 @@ def register(sub: Any) -> None:
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="a method option, repeatable, e.g. --option keep=196 (see docs/methods.md)")
     p.add_argument("--preset", default=None, help="TEAM preset (default: the --suite's own); --method team only")
+    add_towers_argument(p)
     p.add_argument("--suite", default="libero_spatial",
                    help="LIBERO suite the checkpoint was fine-tuned on: picks the default preset and action "
                    "statistics (default libero_spatial)")

@@ -51,6 +51,9 @@ def register(sub: Any) -> None:
         "--option", action="append", default=[], metavar="[METHOD.]KEY=VALUE",
         help="an option: TEAM's by default (--option tau=2), another method's with its name (--option fastv.keep=128)",
     )
+    p.add_argument("--towers", default=None, metavar="SPEC",
+                   help="a tower method (docs/towers.md), e.g. tome:r=10,-1: every figure is of the model with it, and "
+                   "towers.png shows each tower's merged groups on the frames")
     p.add_argument("--seed", type=int, default=None, help="the run's base seed for the LIBERO episode (default 7)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--dtype", default=None, help="bfloat16 (checkpoint default), float32 (random default), float16")
@@ -125,6 +128,16 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
             make_options(name, **({"preset": preset} if name == "team" else {}), **opts)
         except ValueError as e:
             raise CliError(f"--option ({name}): {e}") from None
+    if args.towers:
+        from team_vla.cli.towers_arg import parse_towers
+
+        try:
+            args.towers_spec = parse_towers(args.towers)
+        except ValueError as e:
+            raise CliError(f"--towers: {e}") from None
+        if args.towers_spec[0] != "tome":
+            raise CliError(f"--towers {args.towers}: viz draws ToMe's groups at the tower output; "
+                           f"{args.towers_spec[0]} unmerges inside every block (no groups reach the output)")
     check_device(args.device)
     out = Path(args.out).expanduser()
     if out.exists() and not out.is_dir():
@@ -178,6 +191,27 @@ def _value(v: Any) -> str:
     return str(v)
 
 
+def _towers(model: Any, frames: list[np.ndarray], views: list[str], scene: Any, model_label: str,
+            args: argparse.Namespace, out: Path) -> tuple[Any, dict[str, Any]]:
+    """towers.png (each tower's merged groups, the query's last forward) and its viz.json part."""
+    from team_vla.viz.figures import towers_figure
+
+    method = model.tower_method
+    n = len(frames)
+    groups = {name: g[:n].cpu().numpy() for name, g in method.groups.items()}  # the views of sample 0
+    prefixes = {name: int(t.num_prefix_tokens) for name, t in model.vision_backbone.towers().items()}
+    header = [f"tower method {args.towers}: merged groups per tower (one colour per group of >= 2 patches) | "
+              f"\"{scene.instruction}\"",
+              "random weights (--random-model tiny): which patches merge is arbitrary" if args.random_model else model_label,
+              "each group's patches carry one feature at the tower's output (docs/towers.md)"]
+    rendered = towers_figure(frames, groups, prefixes, header, views, out / "towers.png")
+    return rendered, {
+        "spec": [args.towers_spec[0], args.towers_spec[1]],
+        "lengths": method.stats.as_dict(),
+        "groups": {name: [g[v, prefixes[name]:].tolist() for v in range(n)] for name, g in groups.items()},
+    }
+
+
 def cmd_viz(args: argparse.Namespace) -> int:
     from team_vla.compress.api import backbone_depth, make_compressor, make_options
     from team_vla.compress.wrappers.kept_trace import trace_kept
@@ -190,6 +224,11 @@ def cmd_viz(args: argparse.Namespace) -> int:
     options = validate(args)
     scene = _scene(args)  # LIBERO problems surface before the model loads
     model, model_label = _model(args)
+    if getattr(args, "towers_spec", None) is not None:
+        import team_vla
+
+        team_vla.compress_towers(model, args.towers_spec)  # kept by every trace below (compress keeps the towers)
+        model_label += f" + towers {args.towers}"
     unnorm_key = suite_unnorm_key(model.norm_stats, args.suite) if args.suite is not None else None
     forward = query(model, scene, unnorm_key)
     depth = backbone_depth(model)
@@ -268,6 +307,8 @@ def cmd_viz(args: argparse.Namespace) -> int:
                 for pt in points
             ],
         }
+    if getattr(args, "towers_spec", None) is not None:
+        files["towers"], summary["towers"] = _towers(model, frames, views, scene, model_label, args, out)
     summary["files"] = {
         k: {
             "path": r.path.name,

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Protocol, Union
 
 from team_vla.compress.base import Compressor
-from team_vla.compress.towers import TowerSpec, compress_towers
+from team_vla.compress.towers import KEEP, TowerSpec, compress_towers
 
 #: a registered name, a preset name, an options object, a ready compressor, or None
 MethodSpec = Union[str, Compressor, None, Any]
@@ -174,14 +174,13 @@ def backbone_depth(model: object) -> int:
     return depth
 
 
-def compress(model: Compressible, method: MethodSpec, *, towers: TowerSpec = None, **options: Any) -> Compressible:
+def compress(model: Compressible, method: MethodSpec, *, towers: TowerSpec = KEEP, **options: Any) -> Compressible:
     """Attach a compression method to ``model`` (in place) and return the model.
 
     ``towers``: the tower stage (docs/towers.md), e.g. ``("tome", {"r": 16})``: a method
-    merging tokens inside the vision towers, which composes with any language-side method.
-    ``None`` (the default) is the stock towers: one call sets both stages, so a call
-    without ``towers`` never inherits an earlier call's (``team_vla.compress_towers`` sets
-    the tower stage alone).
+    merging tokens inside the vision towers, which composes with any language-side method;
+    ``None``: the stock towers; left out: the tower stage stays as it is (so a helper that
+    swaps the language-side method, e.g. a tracer, keeps the towers the caller set).
 
     ``method`` is a registered name (``"fastv"``, ``"tome"``, ``"team"``, ...; see
     ``team_vla.methods.available()``) with its options as keywords, a TEAM preset name
@@ -197,7 +196,8 @@ def compress(model: Compressible, method: MethodSpec, *, towers: TowerSpec = Non
             method, options = hook(preset).replace(**options), {}
     compressor = make_compressor(method, **options)
     compressor.check_model(backbone_depth(model))
-    compress_towers(model, towers)  # checked against the towers before anything is attached
+    if towers is not KEEP:
+        compress_towers(model, towers)  # checked against the towers before anything is attached
     compressor.reset()
     model.compressor = compressor
     return model

@@ -43,6 +43,7 @@ __all__ = [
     "make_tower_method",
     "compress_towers",
     "TowerSpec",
+    "KEEP",
 ]
 
 Branch = Literal["attn", "mlp"]
@@ -229,6 +230,9 @@ class TowerEntry:
 
 _TOWER_REGISTRY: dict[str, TowerEntry] = {}
 _LOADED = False
+
+#: ``compress(..., towers=KEEP)`` (the default): leave the tower stage as it is
+KEEP: Any = type("Keep", (), {"__repr__": lambda self: "KEEP"})()
 
 #: what ``towers=`` takes: a name, ``(name, {options})``, an options object, a method, or None
 TowerSpec = Union[str, "tuple[str, Mapping[str, Any]]", TowerMethod, None, Any]

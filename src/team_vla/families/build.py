@@ -96,6 +96,16 @@ def statistics_key(spec: PolicySpec, model: Any) -> tuple[str | None, str]:
     return key, ("" if key == default else f"[unnorm={key}]")
 
 
+def towers_tag(towers: Any) -> str:
+    """The model id's tag for a tower method (other towers, other run): ``[towers=tome:{"r": 16}]``."""
+    if towers is None:
+        return ""
+    import json
+
+    name, options = towers
+    return f"[towers={name}:{json.dumps(dict(options), sort_keys=True, default=list)}]"
+
+
 def build_policy(spec: PolicySpec, progress: Callable[[str], None] | None = None) -> Any:
     """Load (or build) the spec's model, attach its method, wrap it in its family's policy.
 
@@ -109,7 +119,8 @@ def build_policy(spec: PolicySpec, progress: Callable[[str], None] | None = None
     method_options(spec.suite, spec.method, spec.preset, spec.options)  # a ValueError before the model loads
     model, model_id = load_model(spec)
     opts, preset = method_config(spec, model)
-    team_vla.compress(model, opts)
+    team_vla.compress(model, opts, towers=spec.towers)
+    model_id += towers_tag(spec.towers)
     config = {} if opts is None else dataclasses.asdict(opts)
     key, key_tag = statistics_key(spec, model)
     warm = compile_and_warm_up(model, spec.compile, progress or log.info, spec.buckets)

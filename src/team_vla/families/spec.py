@@ -31,6 +31,7 @@ class PolicySpec:
         suite: the LIBERO suite: TEAM's default preset and the default action statistics.
         method, preset, options: a registered method (``team_vla.methods.available()``), TEAM's
             preset (None: the suite's own) and the method's options.
+        towers: the tower stage (docs/towers.md), ``(name, {options})``; None: the stock towers.
         dtype: None: the family's default (bfloat16 for a checkpoint, float32 for random weights).
         device, compile, buckets: where it runs; the ``--compile`` mode (None: eager) and the
             compiled graphs' widths (None: the model's default ladder).
@@ -56,6 +57,7 @@ class PolicySpec:
     layers: int | None = None
     tokenizer: str | Path | None = None
     conventions: Mapping[str, Any] = field(default_factory=dict)
+    towers: tuple[str, Mapping[str, Any]] | None = None
 
     def __post_init__(self) -> None:
         if (self.checkpoint is None) == (self.random_model is None):
@@ -83,6 +85,11 @@ class PolicySpec:
         for name in ("layers", "tokenizer", "conventions", "unnorm_key"):
             if getattr(self, name) not in (None, {}) and name not in entry.takes:
                 raise ValueError(f"{name} does not apply to the {entry.name} family")
+        if self.towers is not None:
+            from team_vla.compress.towers import make_tower_method
+
+            make_tower_method(self.towers)  # a ValueError naming the tower method or option
+            object.__setattr__(self, "towers", (self.towers[0], dict(self.towers[1])))
         if not isinstance(self.model_seed, int) or isinstance(self.model_seed, bool):
             raise ValueError(f"model_seed must be an integer, got {self.model_seed!r}")
 

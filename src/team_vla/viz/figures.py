@@ -22,7 +22,8 @@ from team_vla.compress.wrappers.kept_trace import KeptSet
 from team_vla.compress.team_trace import TeamTrace
 from team_vla.viz import overlay as ov
 
-__all__ = ["DPI", "Rendered", "figure_size_px", "team_panels", "team_figure", "method_figure"]
+__all__ = ["DPI", "Rendered", "figure_size_px", "team_panels", "team_figure", "method_figure", "group_labels",
+           "towers_figure"]
 
 DPI = 100
 PANEL_IN = 2.4  # width of one panel column
@@ -226,6 +227,44 @@ def method_figure(
             extra = int(point.unplaced[v])
             title = f"into layer {point.layer}: {_count(point.kept[v])} kept" + (f" +{extra} recycled" if extra else "")
             _draw(axes[v][c], ov.keep_cells(frame, point.kept[v]), title)
+    _header(fig, header)
+    _row_labels(fig, axes, view_names)
+    return _save(fig, canvas, axes, path, frames[0].shape[0])
+
+
+def group_labels(source: np.ndarray, prefix: int, grid: int) -> np.ndarray:
+    """(grid, grid) labels of one image's patches from a tower's (N0,) source map (the slot
+    of each original token, prefix tokens first): one label per merged group of >= 2
+    patches, in raster order of the group's first patch; -1 for a patch left alone."""
+    slots = np.asarray(source)[prefix:]
+    _, first, inverse, counts = np.unique(slots, return_index=True, return_inverse=True, return_counts=True)
+    rank = np.argsort(np.argsort(first))  # groups numbered by their first patch
+    labels = np.where(counts[inverse] > 1, rank[inverse], -1)
+    return labels.reshape(grid, grid)
+
+
+def towers_figure(
+    frames: Sequence[np.ndarray],
+    groups: dict[str, np.ndarray],
+    prefixes: dict[str, int],
+    header: Sequence[str],
+    view_names: Sequence[str],
+    path: Path,
+) -> Rendered:
+    """The merged groups of each tower (a column per tower, a row per view): every group of
+    two or more patches in its own colour, patches left alone dimmed. ``groups``: tower ->
+    (V, N0) source maps of one sample's views."""
+    names = list(groups)
+    fig, canvas = _figure(len(names), len(frames))
+    axes = _grid_axes(fig, len(names), len(frames))
+    for v, frame in enumerate(frames):
+        for c, name in enumerate(names):
+            grid = int(round((groups[name].shape[1] - prefixes[name]) ** 0.5))
+            labels = group_labels(groups[name][v], prefixes[name], grid)
+            n_groups = len(np.unique(groups[name][v][prefixes[name]:]))
+            merged = int((labels >= 0).sum())
+            _draw(axes[v][c], ov.label_cells(frame, labels, ov.PALETTE, alpha=0.55, background=0.35),
+                  f"{name}: {n_groups} groups, {merged} merged")
     _header(fig, header)
     _row_labels(fig, axes, view_names)
     return _save(fig, canvas, axes, path, frames[0].shape[0])
