@@ -123,7 +123,8 @@ def test_gpu_bench_script_runs_its_code_path_on_cpu(tmp_path: Path) -> None:
     proc = subprocess.run(["bash", str(REPO / "benchmarks" / "gpu_bench.sh"), str(out)], env=env, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert {"bench.md", "bench.json", "figure5_final_tokens.png", "gpu.txt", "compiled.json"} <= {p.name for p in out.iterdir()}
+    assert {"bench.md", "bench.json", "figure5_final_tokens.png", "speedup_vs_flops.png", "gpu.txt",
+            "compiled.json"} <= {p.name for p in out.iterdir()}
     compiled = json.loads((out / "compiled.json").read_text())["modes"]["default"]
     check = compiled["sync_check_team"]  # the CPU stand-in of set_sync_debug_mode("error")
     assert check["graph_calls"] >= 4 and check["reads_inside_graphs"] == 0 and check["reads_outside_graphs"] <= 2
@@ -142,6 +143,26 @@ def test_gpu_bench_script_runs_its_code_path_on_cpu(tmp_path: Path) -> None:
     assert rows[1]["final_visual_tokens"] == 256 and rows[1]["visual_tokens_per_layer"] == [512] * 4 + [256] * 28
     assert rows[1]["timed_model_visual_tokens_per_layer"] == [512, 256]  # the 2-layer tiny model that was timed
     _check_png(out / "figure5_final_tokens.png")
+    _check_png(out / "speedup_vs_flops.png")
+
+
+def test_the_speedup_figure_draws_a_stored_run_beside_the_flops_ideal_curve(tmp_path: Path) -> None:
+    """docs/bench-7b/bench.json (the full-depth bf16 run): one point per row at (its FLOPs %,
+    its measured speed-up), and the ideal curve is 100 / FLOPs % (42.6 % -> 2.35x)."""
+    from team_vla.bench.command import draw_speedup, speedup_points
+    from team_vla.bench.output import ideal_speedup
+
+    result = json.loads((REPO / "docs" / "bench-7b" / "bench.json").read_text())
+    points = speedup_points(result)
+    assert [p["label"] for p in points] == [r["config"] for r in result["rows"]]
+    paper = next(p for p in points if p["label"].startswith("paper_budget"))
+    assert (paper["method"], paper["flops_percent"]) == ("team", pytest.approx(42.6, abs=0.05))
+    assert paper["speedup"] == next(r["speedup_predict_action"] for r in result["rows"] if r["config"] == paper["label"])
+    assert ideal_speedup(100.0) == 1.0 and ideal_speedup(42.6) == pytest.approx(100 / 42.6)
+    with pytest.raises(ValueError, match="flops_percent must be > 0"):
+        ideal_speedup(0.0)
+    draw_speedup(result, tmp_path / "s.png")
+    _check_png(tmp_path / "s.png")
 
 
 def test_schedule_moves_the_cut_layer_to_the_7b_depth() -> None:

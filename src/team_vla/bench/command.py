@@ -7,8 +7,9 @@ latency (median, p90), speed-up (median over rounds of the paired ratio full / c
 end to end and backbone), FLOPs % of the full model at the real 7B shape (from the
 per-layer trace; vision towers and TEAM's own matmuls included), the method's own timed
 work, and the visual tokens entering each layer. Machine, dtype, threads and versions are
-recorded. Writes ``bench.md``, ``bench.json`` and ``figure5_final_tokens.png`` (the paper's
-Figure 5: final visual tokens per method). On a CPU without native bfloat16 it runs the
+recorded. Writes ``bench.md``, ``bench.json``, ``speedup_vs_flops.png`` (each configuration's
+measured speed-up against its FLOPs %, beside the FLOPs-ideal curve 100 / FLOPs %) and
+``figure5_final_tokens.png`` (the paper's Figure 5: final visual tokens per method). On a CPU without native bfloat16 it runs the
 labelled fallback (:mod:`team_vla.bench.hardware`) instead of hours.
 """
 
@@ -22,6 +23,7 @@ from typing import Any, Callable, Sequence
 from team_vla.bench.hardware import ModelPlan, has_native_bf16, plan_model
 
 FIGURE5 = "figure5_final_tokens.png"
+SPEEDUP_FIGURE = "speedup_vs_flops.png"
 
 
 def final_visual(stats: Any) -> int:
@@ -190,7 +192,9 @@ def markdown(result: dict[str, Any], command: str) -> str:
         f"instance, timer {env['timer']}; speed-up = median over rounds of full / config in the same round",
         f"- FLOPs % @7B: {result['flops_source']}; vision towers and TEAM's own matmuls included",
         "- own work: the method's timed selection / scoring / merging (TEAM: stage 1 + stage 2)",
-        "", markdown_table(header, rows), f"Figure 5 (final visual tokens per method): `{FIGURE5}`",
+        "", markdown_table(header, rows),
+        f"Speed-up against FLOPs % beside the FLOPs-ideal curve 100 / FLOPs %: `{SPEEDUP_FIGURE}`", "",
+        f"Figure 5 (final visual tokens per method): `{FIGURE5}`",
     ]
     if env["fallback"]:
         lines.insert(4, f"- **{'TRUNCATED' if '[TRUNCATED]' in env['model'] else 'FALLBACK'}**: {env['model_reason']}. "
@@ -199,14 +203,32 @@ def markdown(result: dict[str, Any], command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def speedup_points(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """The rows of a bench result as :func:`team_vla.bench.output.speedup_plot` draws them."""
+    return [{"label": r["config"], "method": r["method"], "flops_percent": r["flops_percent_7b"],
+             "speedup": r["speedup_predict_action"], "speedup_backbone": r.get("speedup_backbone")}
+            for r in result["rows"]]
+
+
+def draw_speedup(result: dict[str, Any], path: Path) -> None:
+    """``speedup_vs_flops.png`` of a bench result (a fresh one, or a stored ``bench.json``)."""
+    from team_vla.bench.output import speedup_plot
+
+    env = result["env"]
+    speedup_plot(path, speedup_points(result),
+                 f"Speed-up vs FLOPs % ({env['model']}; measured {env.get('time', '')[:10]}; random weights)")
+
+
 def write_bench(result: dict[str, Any], out: Path, command: str) -> dict[str, str]:
     from team_vla.bench.output import bar_plot, out_dir, write_json
 
     out = out_dir(out)
-    files = {"markdown": str(out / "bench.md"), "json": str(out / "bench.json"), "figure5": str(out / FIGURE5)}
+    files = {"markdown": str(out / "bench.md"), "json": str(out / "bench.json"), "figure5": str(out / FIGURE5),
+             "speedup": str(out / SPEEDUP_FIGURE)}
     result = {**result, "command": command}
     write_json(Path(files["json"]), result)
     Path(files["markdown"]).write_text(markdown(result, command))
+    draw_speedup(result, Path(files["speedup"]))
     rows = result["rows"]
     full = next(r["final_visual_tokens"] for r in rows if r["config"] == "full")
     bar_plot(Path(files["figure5"]), [r["config"] for r in rows], [r["final_visual_tokens"] for r in rows],

@@ -1,4 +1,4 @@
-"""Writing benchmark results: markdown tables, CSV, JSON, and the two plots (matplotlib, no screen)."""
+"""Writing benchmark results: markdown tables, CSV, JSON, and the plots (matplotlib, no screen)."""
 
 from __future__ import annotations
 
@@ -89,6 +89,52 @@ def scatter_plot(path: Path, xs: Sequence[float], ys: Sequence[float], labels: S
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+
+
+def ideal_speedup(flops_percent: float) -> float:
+    """The speed-up a method would have if time were FLOPs: 100 / FLOPs %."""
+    if not flops_percent > 0:
+        raise ValueError(f"flops_percent must be > 0, got {flops_percent}")
+    return 100.0 / flops_percent
+
+
+def speedup_plot(path: Path, points: Sequence[dict[str, Any]], title: str) -> None:
+    """Each configuration's measured speed-up against its FLOPs % of the full model, beside the
+    FLOPs-ideal curve ``100 / FLOPs %``: a point on the curve turned every FLOP saved into time.
+
+    ``points``: ``{"label", "method", "flops_percent", "speedup"}`` and optionally
+    ``"speedup_backbone"`` (drawn hollow, the backbone alone); one colour per method.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=FIGSIZE_IN, dpi=DPI)
+    low = min([p["flops_percent"] for p in points] + [100.0])
+    xs = [low * 0.9 + (100.0 - low * 0.9) * i / 200 for i in range(201)]
+    ax.plot(xs, [ideal_speedup(x) for x in xs], color="gray", linestyle="--", linewidth=1,
+            label="FLOPs-ideal: 100 / FLOPs %", zorder=1)
+    methods = list(dict.fromkeys(p["method"] for p in points))
+    palette = [plt.get_cmap("tab10")(i) for i in (0, 2, 4, 5, 6, 7, 8, 9, 1)]  # red is TEAM's alone
+    others = iter(palette * (1 + len(methods) // len(palette)))
+    for method in methods:
+        mine = [p for p in points if p["method"] == method]
+        color = "#c44e52" if method == "team" else next(others)
+        ax.scatter([p["flops_percent"] for p in mine], [p["speedup"] for p in mine], color=color, zorder=3,
+                   label=f"{method} (predict_action)")
+        backbone = [p for p in mine if p.get("speedup_backbone") is not None]
+        if backbone:
+            ax.scatter([p["flops_percent"] for p in backbone], [p["speedup_backbone"] for p in backbone],
+                       facecolors="none", edgecolors=color, zorder=2)
+        for p in mine:
+            ax.annotate(p["label"], (p["flops_percent"], p["speedup"]), textcoords="offset points", xytext=(4, -9),
+                        fontsize=6)
+    ax.scatter([], [], facecolors="none", edgecolors="black", label="hollow: the backbone alone")
+    ax.grid(True, alpha=0.3)
+    ax.set_xlabel("FLOPs % of the full model")
+    ax.set_ylabel("measured speed-up (x, full / config, same rounds)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=6, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
