@@ -134,7 +134,7 @@ def test_gpu_bench_script_runs_its_code_path_on_cpu(tmp_path: Path) -> None:
     assert [r["config"] for r in rows] == ["full", "fastv_default"]
     assert result["command"].startswith("team-vla bench --config tiny --device cpu --methods fastv")
     assert rows[0]["flops_percent_7b"] == 100.0 and rows[0]["final_visual_tokens"] == 512
-    assert rows[1]["flops_percent_7b"] == pytest.approx(65.5, abs=0.1)  # docs/results.md, FastV default, same trace
+    assert rows[1]["flops_percent_7b"] == pytest.approx(65.5, abs=0.1)  # docs/history.md, FastV default, same trace
     assert rows[0]["speedup_predict_action"] == 1.0 and len(rows[1]["predict_action_ms"]["samples"]) == 1
     env = result["env"]
     assert env["timer"] == "wall clock (perf_counter)" and env["threads"] >= 1 and "torch" in env and "team_vla" in env

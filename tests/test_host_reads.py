@@ -125,7 +125,7 @@ def test_lazy_statistics_equal_reading_the_device_at_every_layer(model, name: st
 
 
 # ---------------------------------------------------------------------------- buckets
-#: a fine ladder for the check (the default ladder is docs/results.md's choice)
+#: a fine ladder for the check (the default ladder is docs/history.md's choice)
 LADDER = tuple(range(16, 1025, 16))
 #: the 6 layers of ``model6`` and the action head's 2 blocks, the widest sum over max(LADDER) keys
 PADDING_REL_L2 = reordered_rel_l2(6 + 2, max(LADDER))

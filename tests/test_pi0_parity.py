@@ -121,7 +121,7 @@ def test_bfloat16_deviation_is_small(pi0_golden, case: str, capsys: pytest.Captu
     with capsys.disabled():
         print(f"\n[{case}] bfloat16 vs float32 golden: relative L2 {err:.3g}, "
               f"max abs {(actions - g.tensors['actions']).abs().max().item():.3g}")
-    # Bounds near what this CPU measures (pi0_small 0.069, pi05_small 0.0031; docs/results.md),
+    # Bounds near what this CPU measures (pi0_small 0.069, pi05_small 0.0031; docs/history.md),
     # so a precision regression shows; and far above float32's 6e-6 / 2e-7, so bf16 really ran.
     bound = {"pi0_small": 0.085, "pi05_small": 0.004}[case]
     assert 1e-4 < err < bound, f"bf16 deviates by relative L2 {err:.3g} (expected in (1e-4, {bound}))"

@@ -201,7 +201,7 @@ def _ms(r: dict[str, Any]) -> str:
 
 
 def markdown(result: dict[str, Any], command: str) -> str:
-    """The table ``docs/results.md`` quotes, with what it was measured on."""
+    """The table ``docs/history.md`` quotes, with what it was measured on."""
     from team_vla.bench.output import markdown_table
 
     env = result["env"]

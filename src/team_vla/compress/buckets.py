@@ -10,7 +10,7 @@ tops out at the model's full sequence width (:meth:`sequence_width`; wider input
 their own width: the compiled model's eager fallback).
 
 The default ratio and alignment were chosen by ``benchmarks/bucket_ladder.py`` over the
-widths TEAM and the plain model meet on LIBERO (docs/results.md, "The default bucket
+widths TEAM and the plain model meet on LIBERO (docs/history.md, "The default bucket
 ladder"; docs/bucket_ladder.json): of the candidates whose padding costs under 5 % of the
 FLOPs for every model family, with and without TEAM, the one that meets the fewest graphs.
 An eager model pads nothing by default (``model.buckets`` None): there the padding would
