@@ -44,15 +44,10 @@ UNNORM = "libero_spatial_no_noops"
 
 
 def timed(model: Any, frames: Any, proprio: Any) -> float:
-    """One ``predict_action``, wall ms (synchronised on CUDA)."""
-    cuda = model.device.type == "cuda"
-    if cuda:
-        torch.cuda.synchronize(model.device)
-    t = time.perf_counter()
-    model.predict_action(frames, "put the bowl on the plate", proprio, unnorm_key=UNNORM)
-    if cuda:
-        torch.cuda.synchronize(model.device)
-    return (time.perf_counter() - t) * 1e3
+    """One ``predict_action`` in ms: CUDA events around it on a GPU (the stream's time, read
+    after it), ``perf_counter`` on a CPU."""
+    return harness.make_timer(model.device).time_ms(
+        lambda: model.predict_action(frames, "put the bowl on the plate", proprio, unnorm_key=UNNORM))
 
 
 def guard_graphs(model: Any, enter: Callable[[], Any]) -> list[int]:
@@ -111,7 +106,12 @@ def sync_check(model: Any, frames: Any, proprio: Any) -> dict[str, Any]:
             "reads_outside_graphs": sum(total.values()) - sum(inside.values())}
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
+def run(args: argparse.Namespace, save: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Every mode's rows; ``save(result so far)`` after each configuration and mode (the JSON
+    is rewritten as rows come: a timeout leaves the finished ones)."""
+    from sdpa_kernels import sdpa_kernels  # benchmarks/sdpa_kernels.py, beside this script
+
+    save = save or (lambda result: None)
     plan = plan_model(args.config, args.device, args.dtype)
     model = harness.build_model(plan)
     depth = model.num_backbone_layers
@@ -119,9 +119,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     frames, proprio = harness.make_inputs(0)
     out: dict[str, Any] = {"config": args.config, "device": str(model.device), "dtype": str(model.dtype),
                            "layers": depth, "backend": args.backend, "repeats": args.repeats, "modes": {}}
+    save(out)
     for mode in args.modes:
+        t0 = time.perf_counter()
         team_vla.compile(model, mode=mode, backend=args.backend)
-        row: dict[str, Any] = {}
+        row: dict[str, Any] = {"compile_call_s": time.perf_counter() - t0}
+        out["modes"][mode] = row
         for name, spec in specs.items():
             team_vla.compress(model, spec)
             first = timed(model, frames, proprio)  # the graphs of this configuration compile here
@@ -139,9 +142,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "eager_samples": eager_ms, "compiled_samples": compiled_ms,
                 "steady_recompiles": after["recompiles"] - before["recompiles"],
             }
+            # which attention kernel each variant ran (the compiled layer runs pass a bool mask)
+            with eager_forward(model):
+                row[name]["sdpa_kernels_eager"] = sdpa_kernels(lambda: timed(model, frames, proprio))
+            row[name]["sdpa_kernels_compiled"] = sdpa_kernels(lambda: timed(model, frames, proprio))
+            save(out)
         team_vla.compress(model, specs["team"])
         row["sync_check_team"] = sync_check(model, frames, proprio)
-        out["modes"][mode] = row
+        save(out)
         print(f"{mode}: " + ", ".join(f"{n} eager {row[n]['eager_ms']:.1f} ms / compiled {row[n]['compiled_ms']:.1f} ms "
                                       f"(first {row[n]['first_compiled_query_ms']:.0f} ms)" for n in specs)
               + f"; sync check {row['sync_check_team']}", flush=True)
@@ -165,9 +173,17 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--modes: {bad} not in {', '.join(MODES)}")
     if args.repeats < 1:
         p.error("--repeats must be >= 1")
-    result = run(args)
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(result, indent=1))
+    path = Path(args.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    def save(result: dict[str, Any]) -> None:  # atomic: a reader never sees half a file
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(result, indent=1))
+        tmp.replace(path)
+
+    result = run(args, save)
+    result["complete"] = True
+    save(result)
     return 0
 
 

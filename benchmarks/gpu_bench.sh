@@ -1,4 +1,8 @@
 #!/usr/bin/env bash
+# For a GPU window use benchmarks/gpu_window.sh (docs/gpu.md): every step its own process and
+# JSON, budgets from the time left, CUDA graphs before the default mode, pi0 and OpenVLA too.
+# This script stays for `team-vla bench`'s Markdown/Figure 5 output on a GPU.
+#
 # The full 7B comparison on one CUDA GPU, in one call, in under 8 minutes:
 #   `team-vla bench` at the real OpenVLA-OFT 7B shape (random weights: the speed is real),
 #   bfloat16, CUDA-event timing after warm-up rounds, the full model as the same-run baseline,
@@ -16,11 +20,11 @@
 # Writes compiled.json / compiled.txt.
 #
 # Knobs (environment): PYTHON (default .venv/bin/python, else python3), REPEATS (20),
-# WARMUP (3), METHODS (all), DEVICE (cuda), CONFIG (full), BUDGET_S (420: the bench's own
+# WARMUP (3), METHODS (all), DEVICE (cuda), CONFIG (full), BUDGET_S (300: the bench's own
 # time limit), FLOPS_REPORT (1; 0 skips the 12 s FLOPs report), SKIP_BENCH (0; 1 runs the
-# compiled part only), COMPILE_MODES (default,max-autotune,reduce-overhead; empty skips it),
+# compiled part only), COMPILE_MODES (reduce-overhead,default; empty skips it),
 # COMPILE_BACKEND (inductor; "eager" traces only: the CPU smoke), COMPILE_REPEATS (10),
-# COMPILE_BUDGET_S (480). DEVICE=cpu CONFIG=tiny runs the same code path on a CPU
+# COMPILE_BUDGET_S (240; with BUDGET_S under the device's 600 s a command). DEVICE=cpu CONFIG=tiny runs the same code path on a CPU
 # (tests/test_bench.py does): only the CUDA-event timer and the sync debug mode need a GPU
 # (the timer's code is tested with a stand-in event class; on a CPU the check counts the
 # device reads inside and outside the graph calls instead).
@@ -35,7 +39,7 @@ DEVICE=${DEVICE:-cuda}
 CONFIG=${CONFIG:-full}
 REPEATS=${REPEATS:-20}
 WARMUP=${WARMUP:-3}
-BUDGET_S=${BUDGET_S:-420}
+BUDGET_S=${BUDGET_S:-300}
 export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 mkdir -p "$OUT_DIR"
 
@@ -61,13 +65,14 @@ if [[ "${SKIP_BENCH:-0}" != 1 ]]; then
     echo "gpu_bench.sh: bench took $(( $(date +%s) - start )) s" | tee -a "$OUT_DIR/gpu.txt"
 fi
 
-COMPILE_MODES=${COMPILE_MODES-default,max-autotune,reduce-overhead}
+# CUDA graphs first (a cold max-autotune compile would eat the budget), then the default mode
+COMPILE_MODES=${COMPILE_MODES-reduce-overhead,default}
 if [[ -n "$COMPILE_MODES" ]]; then
     cargs=(--config "$CONFIG" --device "$DEVICE" --modes "$COMPILE_MODES" --backend "${COMPILE_BACKEND:-inductor}"
            --repeats "${COMPILE_REPEATS:-10}" --json "$OUT_DIR/compiled.json")
     if [[ "$CONFIG" == full ]]; then cargs+=(--dtype bfloat16); fi
     start=$(date +%s)
-    timeout "${COMPILE_BUDGET_S:-480}" "$PYTHON" benchmarks/compiled_check.py "${cargs[@]}" | tee "$OUT_DIR/compiled.txt"
+    timeout "${COMPILE_BUDGET_S:-240}" "$PYTHON" benchmarks/compiled_check.py "${cargs[@]}" | tee "$OUT_DIR/compiled.txt"
     echo "gpu_bench.sh: compiled check took $(( $(date +%s) - start )) s" | tee -a "$OUT_DIR/gpu.txt"
 fi
 

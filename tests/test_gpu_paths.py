@@ -157,3 +157,15 @@ def test_without_simplejpeg_the_model_runs_and_the_jpeg_round_trip_says_what_is_
         image.jpeg_roundtrip(np.zeros((8, 8, 3), np.uint8))
     out = model.forward_tokens(**inputs)
     assert out.normalized_actions.shape == (1, 8, 7)
+
+
+def test_team_vla_bench_reports_every_round_as_it_goes() -> None:
+    """``team-vla bench`` hands each timed round's samples to ``progress`` (the command writes
+    them to bench.json at once), so a run cut short leaves the rounds it finished."""
+    from team_vla.bench.command import run_bench
+
+    partials: list[dict] = []
+    result = run_bench(config="tiny", methods=["uniform"], repeats=2, warmup=0, progress=partials.append)
+    assert [p["rounds_done"] for p in partials] == [1, 2] and all(p["partial"] for p in partials)
+    assert [[len(r["predict_action_ms"]["samples"]) for r in p["rows"]] for p in partials] == [[1, 1], [2, 2]]
+    assert [r["config"] for r in partials[-1]["rows"]] == [r["config"] for r in result["rows"]]

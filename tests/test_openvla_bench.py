@@ -12,7 +12,12 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.mark.slow  # ~45 s on the shared machine (it builds the 7B meta model for the FLOPs)
 def test_openvla_bench_times_prefill_and_decode_apart() -> None:
-    result = run_openvla_bench(layers=2, repeats=2, warmup=0, methods=("team", "fastv"), base=OpenVLAConfig.tiny())
+    partials: list[dict] = []
+    result = run_openvla_bench(layers=2, repeats=2, warmup=0, methods=("team", "fastv"), base=OpenVLAConfig.tiny(),
+                               progress=partials.append)
+    # written as it goes: one partial per timed round, the samples so far
+    assert [p["rounds_done"] for p in partials] == [1, 2]
+    assert [len(p["samples_ms"]["full"]["query"]) for p in partials] == [1, 2]
     rows = result["rows"]
     assert list(rows) == ["full", "team_libero_goal", "fastv_default"]
     full = rows["full"]

@@ -103,10 +103,13 @@ def run_bench(
     log: Callable[[str], None] | None = None,
     towers: Any = None,
     configs: Sequence[str] | None = None,
+    progress: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Measure everything; the JSON-ready result. ``towers`` (``(name, {options})``): each
     configuration also with that tower method (docs/towers.md); ``configs``: only these
-    configuration names (the full model always runs: it is the baseline)."""
+    configuration names (the full model always runs: it is the baseline). ``progress(partial)``
+    after every timed round: each configuration's samples so far (``"partial": True``), for a
+    caller that writes them as they come."""
     import torch
 
     from team_vla.bench import harness
@@ -124,9 +127,17 @@ def run_bench(
     timed_specs = harness.fit_specs(specs, depth)
     frames, proprio = harness.make_inputs(0)
     timer = timer or harness.make_timer(torch.device(device))
+
+    def partial(done: int, so_far: dict[str, Any]) -> None:
+        if progress is not None:
+            progress({"benchmark": "team-vla bench", "partial": True, "rounds_done": done, "repeats": repeats,
+                      "config": config, "device": device, "dtype": plan.dtype, "layers": depth,
+                      "rows": [{"config": k, "predict_action_ms": {"samples": list(s.total)},
+                                "backbone_ms": {"samples": list(s.backbone)}} for k, s in so_far.items()]})
+
     samples = harness.interleaved(
         model, timed_specs, repeats, warmup, frames, proprio, timer,
-        on_round=(lambda i, n: log(f"round {i}/{n} done")) if log else None,
+        on_round=(lambda i, n: log(f"round {i}/{n} done")) if log else None, on_samples=partial,
     )
     flops, token_traces, flops_source = seven_b_flops(timed_specs if plan.layers is None and config == "full" else specs, model,
                                         plan, {k: s.stats for k, s in samples.items()})

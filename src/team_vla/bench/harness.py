@@ -215,9 +215,11 @@ def interleaved(
     timer: Any | None = None,
     on_round: Callable[[int, int], None] | None = None,
     instruction: str = INSTRUCTION,
+    on_samples: Callable[[int, dict[str, "Samples"]], None] | None = None,
 ) -> dict[str, Samples]:
     """``warmup`` untimed then ``repeats`` timed rounds over all ``specs`` (the model's
-    compressor is detached at the end)."""
+    compressor is detached at the end); ``on_samples(timed rounds done, samples)`` after each
+    timed round (a caller writes them as they come)."""
     from team_vla import compress
 
     if repeats < 1 or warmup < 0:
@@ -236,6 +238,8 @@ def interleaved(
             out[name].own.append(method_own_ms(st.timings_ms))
         if on_round is not None:
             on_round(round_ + 1, warmup + repeats)
+        if on_samples is not None and round_ >= warmup:
+            on_samples(round_ + 1 - warmup, out)
     compress(model, None)
     return out
 

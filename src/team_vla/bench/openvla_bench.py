@@ -66,9 +66,12 @@ def run_openvla_bench(
     device: str = "cpu",
     log: Callable[[str], None] | None = None,
     base: Any = None,
+    progress: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Time every configuration in interleaved rounds; returns a JSON-friendly result.
-    ``base``: the config to truncate (default the 7B's; tests pass the tiny one)."""
+    ``base``: the config to truncate (default the 7B's; tests pass the tiny one).
+    ``progress``: called after every timed round with the samples so far (a caller writes
+    them as they come: a timeout then leaves the rounds that finished)."""
     from dataclasses import replace
 
     from team_vla import OpenVLA, OpenVLAConfig
@@ -95,6 +98,9 @@ def run_openvla_bench(
                     samples[name][part].append(ms)
         if log is not None:
             log(f"openvla bench: round {round_ + 1}/{warmup + repeats}")
+        if progress is not None and round_ >= warmup:
+            progress({"rounds_done": round_ + 1 - warmup, "repeats": repeats,
+                      "samples_ms": {k: {p: list(v) for p, v in s.items()} for k, s in samples.items()}})
     from team_vla import compress
 
     compress(model, None)

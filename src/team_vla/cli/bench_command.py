@@ -90,10 +90,14 @@ def bench_openvla(args: argparse.Namespace, methods: list[str] | None) -> int:
     if args.dtype not in dtype:
         raise ValueError(f"--dtype {args.dtype!r}: expected float32 or bfloat16 for --model openvla")
     out = out_dir(args.out)
-    result = run_openvla_bench(layers=args.fallback_layers or (None if on_gpu else 4), repeats=args.repeats, warmup=args.warmup,
+    path = Path(out) / "bench_openvla.json"
+
+    def progress(partial: dict[str, Any]) -> None:  # every round's samples, until the result replaces them
+        path.write_text(json.dumps({"model": "openvla", "partial": True, **partial}, indent=2))
+
+    result = run_openvla_bench(progress=progress, layers=args.fallback_layers or (None if on_gpu else 4), repeats=args.repeats, warmup=args.warmup,
                                methods=methods or OPENVLA_METHODS, dtype=dtype[args.dtype], device=args.device, log=log)
     result["command"] = command_line(args)
-    path = Path(out) / "bench_openvla.json"
     path.write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=2))
     print(f"wrote {path}", file=sys.stderr)
@@ -131,6 +135,8 @@ def torch_dtype(name: str) -> Any:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """Bad input: a ValueError or CliError naming the flag (``team-vla: error: ...``, exit 2)."""
+    import json
+
     from team_vla.bench.output import out_dir
     from team_vla.cli.common import check_device, int_in, log
 
@@ -176,9 +182,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     configs = [c.strip() for c in args.configs.split(",") if c.strip()] if getattr(args, "configs", None) else None
     keep_configs(select_specs(methods, towers), configs)  # bad names fail before the model is built
     out = out_dir(args.out)
+    partial_json = Path(out) / "bench.json"
+
+    def progress(partial: dict[str, Any]) -> None:  # every round's samples, until the final file replaces them
+        tmp = partial_json.with_suffix(".tmp")
+        tmp.write_text(json.dumps(partial, indent=1))
+        tmp.replace(partial_json)
+
     result = run_bench(config=args.config, device=args.device, dtype=args.dtype, methods=methods, repeats=args.repeats,
                        warmup=args.warmup, fallback_layers=args.fallback_layers,
-                       truncate_layers=args.truncate_layers, log=log, towers=towers, configs=configs)
+                       truncate_layers=args.truncate_layers, log=log, towers=towers, configs=configs,
+                       progress=progress)
     files = write_bench(result, out, command_line(args))
     print(Path(files["markdown"]).read_text(), end="")
     print("wrote " + ", ".join(files.values()), file=sys.stderr)
