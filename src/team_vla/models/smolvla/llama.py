@@ -33,24 +33,10 @@ from team_vla.compress.base import CompressionStats, Compressor, SequenceState
 from team_vla.compress.layout import Role, TokenLayout
 from team_vla.compress.loop import WhenReplaced, before_mlp, layer_lengths, run_layers
 from team_vla.models.pi0.gemma import PrefixKV, apply_rope, attend
+from team_vla.models.prismatic.backbone import RMSNorm as LlamaRMSNorm  # w * x / rms(x), float32 inside
 from team_vla.models.smolvla.config import DecoderConfig
 
 __all__ = ["LlamaRMSNorm", "LlamaLayer", "PrefixLlama", "ExpertLlama", "CrossKV", "rope_cos_sin", "prefix_mask"]
-
-
-class LlamaRMSNorm(nn.Module):
-    """``weight * (x / sqrt(mean(x^2) + eps))``, the normalisation in float32 (HF Llama)."""
-
-    def __init__(self, dim: int, eps: float) -> None:
-        super().__init__()
-        self.eps = eps
-        self.weight = nn.Parameter(torch.ones(dim))
-
-    def forward(self, x: Tensor) -> Tensor:
-        dtype = x.dtype
-        h = x.float()
-        h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + self.eps)
-        return self.weight * h.to(dtype)
 
 
 def rope_cos_sin(position_ids: Tensor, head_dim: int, theta: float, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
