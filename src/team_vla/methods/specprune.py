@@ -340,7 +340,7 @@ class SpecPruneCompressor(FrameDiffCompressor):
         cap = o.static_precise if precise else o.static_coarse
         self._k = o.protect_precise if precise else o.protect_coarse
         v, p = layout.num_views, layout.grid * layout.grid
-        self._patch_pos = _patch_positions(state, v, p)
+        self._patch_pos = temporal.patch_positions(state, v, p, "specprune")
         with Timer(self.stats, "method.select", state.hidden.device):
             reference, steps_back = self._reference(frames)
             self._static = static_patches(patch_cosine(frames, reference, layout.grid), o.threshold, cap).to(
@@ -426,16 +426,6 @@ class SpecPruneCompressor(FrameDiffCompressor):
         self._prev_frames = self._frames_now
         held = self._prev_frames if self.options.reference == "query" else list(self._buffer)
         self.stats.state_bytes = [temporal.tensor_bytes(held) + self._moved.nbytes]
-
-
-def _patch_positions(state: SequenceState, views: int, patches: int) -> Tensor:
-    lay = state.layout
-    vis = lay.visual[0]
-    out = torch.full((views, patches), -1, dtype=torch.long, device=state.hidden.device)
-    out[lay.views[0][vis], lay.patches[0][vis]] = state.position_ids[0][vis]
-    if bool((out < 0).any()):
-        raise ValueError("specprune needs every patch of every view in its input (run it without another pruner)")
-    return out
 
 
 def _prompt_slots(state: SequenceState) -> Tensor:

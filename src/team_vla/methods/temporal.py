@@ -91,3 +91,15 @@ def tensor_bytes(*items: object) -> int:
         elif isinstance(item, (list, tuple)):
             total += tensor_bytes(*item)
     return total
+
+
+def patch_positions(state: SequenceState, views: int, patches: int, method: str) -> Tensor:
+    """(V, P) sequence position of each (view, patch) of the single sample; a ValueError
+    naming ``method`` if a patch is missing (another pruner ran before it)."""
+    lay = state.layout
+    vis = lay.visual[0]
+    out = torch.full((views, patches), -1, dtype=torch.long, device=state.hidden.device)
+    out[lay.views[0][vis], lay.patches[0][vis]] = state.position_ids[0][vis]
+    if bool((out < 0).any()):
+        raise ValueError(f"{method} needs every patch of every view in its input (run it without another pruner)")
+    return out

@@ -74,6 +74,7 @@ from team_vla.methods.temporal import (
     check_single_sample,
     frames_of,
     patch_cosine,
+    patch_positions,
     static_patches,
     tensor_bytes,
     top_per_view,
@@ -215,7 +216,7 @@ class VLACacheCompressor(FrameDiffCompressor):
         fresh = not (self._complete and self._same_sequence(signature))
         self._signature, self._complete = signature, False
         v, p = layout.num_views, layout.grid * layout.grid
-        self._patch_pos = _patch_positions(state, v, p)
+        self._patch_pos = patch_positions(state, v, p, "vla_cache")
         info: dict[str, object] = {"fresh": fresh}
         if not fresh:
             with Timer(self.stats, "method.select", state.hidden.device):
@@ -308,17 +309,6 @@ class VLACacheCompressor(FrameDiffCompressor):
             tensor_bytes(self._cache, self._prev_frames, self._relevance, list(self._signature or ()))
             + 8 * len(self._entropies)
         ]
-
-
-def _patch_positions(state: SequenceState, views: int, patches: int) -> Tensor:
-    """(V, P) sequence position of each (view, patch) of the single sample."""
-    lay = state.layout
-    vis = lay.visual[0]
-    out = torch.full((views, patches), -1, dtype=torch.long, device=state.hidden.device)
-    out[lay.views[0][vis], lay.patches[0][vis]] = state.position_ids[0][vis]
-    if bool((out < 0).any()):
-        raise ValueError("vla_cache needs every patch of every view in its input (run it without another pruner)")
-    return out
 
 
 def _relevance_rows(state: SequenceState, count: int) -> Tensor:

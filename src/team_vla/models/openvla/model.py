@@ -38,12 +38,10 @@ from team_vla.models.openvla.tokens import detokenize
 from team_vla.models.prismatic import checkpoint as ckpt
 from team_vla.models.prismatic.backbone import LayerKV, LlamaBackbone
 from team_vla.models.prismatic.config import PROMPT_END_TOKEN
-from team_vla.models.prismatic.image import TOWER_NORMS, frames_from_pixel_values
 from team_vla.models.prismatic.model import PrismaticProperties, ProcessorSlot, check_load_dtype, load_checked
 from team_vla.models.prismatic.projector import FusedProjector
-from team_vla.models.prismatic.recipe import random_model
 from team_vla.models.prismatic.sequence import PromptRow, checked_prompt_rows
-from team_vla.models.prismatic.stats import resolve_unnorm_key, synthetic_libero_stats, unnormalize_actions
+from team_vla.models.prismatic.stats import resolve_unnorm_key, unnormalize_actions
 from team_vla.models.prismatic.vision import FusedVisionBackbone
 
 __all__ = ["OpenVLA", "OpenVLAOutput"]
@@ -128,10 +126,7 @@ class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, TowerHost, nn.
         fast: bool | None = None,
     ) -> "OpenVLA":
         """Deterministic random weights (the golden recipe; pool-tiled above 3e8 parameters)."""
-        model = random_model(lambda: cls(config), seed, dtype, device, fast)
-        model.norm_stats = synthetic_libero_stats()
-        model._attach_synthetic_processor()
-        return model  # type: ignore[return-value]
+        return cls._random_prismatic(config, seed, dtype, device, fast)  # type: ignore[no-any-return]
 
     @classmethod
     def from_pretrained(
@@ -194,13 +189,7 @@ class OpenVLA(PrismaticProperties, ProcessorSlot, CompressorHost, TowerHost, nn.
         )
         timing = CompressionStats()
         self.begin_graphs()
-        norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
-        frames = frames_from_pixel_values(pixel_values.to(dev), norms) if self._compressor.needs_frames else None
-        pixel_values = pixel_values.to(device=dev, dtype=dtype)
-        with Timer(timing, "vision", dev):
-            features = self.run_graph("vision", self.vision_backbone, pixel_values)
-        with Timer(timing, "projector", dev):
-            patches = self.run_graph("projector", self.projector, features)
+        pixel_values, frames, features, patches = self.visual_tokens(pixel_values, timing)
         lm = self.language_model.model
         grid = self.vision_backbone.grid
         with Timer(timing, "backbone", dev):

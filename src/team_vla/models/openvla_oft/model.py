@@ -29,16 +29,13 @@ from team_vla.models.prismatic import checkpoint as ckpt
 from team_vla.models.prismatic.backbone import LlamaBackbone
 from team_vla.models.prismatic.config import OFTConfig
 from team_vla.models.openvla_oft.heads import L1RegressionActionHead
-from team_vla.models.prismatic.image import TOWER_NORMS, frames_from_pixel_values
 from team_vla.models.prismatic.projector import FusedProjector, ProprioProjector
-from team_vla.models.prismatic.recipe import random_model
 from team_vla.models.openvla_oft.sequence import assemble_sequence
 from team_vla.models.prismatic.model import PrismaticProperties, ProcessorSlot, check_load_dtype, load_checked
 from team_vla.models.prismatic.sequence import checked_prompt_rows
 from team_vla.models.prismatic.stats import (
     normalize_proprio,
     resolve_unnorm_key,
-    synthetic_libero_stats,
     unnormalize_actions,
 )
 from team_vla.models.prismatic.vision import FusedVisionBackbone
@@ -113,10 +110,7 @@ class OpenVLAOFT(PrismaticProperties, ProcessorSlot, CompressorHost, TowerHost, 
         default above 3e8 parameters) fills tensors from one shared pool of normal samples
         with the recipe's scales: deterministic and seconds for 7B, good for timing only.
         """
-        model = random_model(lambda: cls(config), seed, dtype, device, fast, _recipe_name)
-        model.norm_stats = synthetic_libero_stats()
-        model._attach_synthetic_processor()
-        return model
+        return cls._random_prismatic(config, seed, dtype, device, fast, _recipe_name)  # type: ignore[no-any-return]
 
     @classmethod
     def from_pretrained(
@@ -182,14 +176,8 @@ class OpenVLAOFT(PrismaticProperties, ProcessorSlot, CompressorHost, TowerHost, 
         )
         timing = CompressionStats()
         self.begin_graphs()
-        norms = getattr(self._processor, "tower_norms", TOWER_NORMS)
-        # only a method that compares frames reads them; recovered before any cast to bf16
-        frames = frames_from_pixel_values(pixel_values.to(dev), norms) if self._compressor.needs_frames else None
-        pixel_values = pixel_values.to(device=dev, dtype=dtype)
-        with Timer(timing, "vision", dev):
-            features = self.run_graph("vision", self.vision_backbone, pixel_values)
+        pixel_values, frames, features, patches = self.visual_tokens(pixel_values, timing)
         with Timer(timing, "projector", dev):
-            patches = self.run_graph("projector", self.projector, features)
             proprio_emb = self.proprio_projector(proprio.to(device=dev, dtype=dtype))
         lm = self.language_model.model
         with Timer(timing, "backbone", dev):

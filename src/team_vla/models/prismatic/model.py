@@ -5,18 +5,19 @@ and the strict loading of a checkpoint folder."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from team_vla.compress.base import Compressor
+from team_vla.compress.base import CompressionStats, Compressor, Timer
 from team_vla.models.prismatic import checkpoint as ckpt
 from team_vla.models.prismatic.backbone import LlamaBackbone
 from team_vla.models.prismatic.config import OFTConfig
 from team_vla.models.prismatic.image import TOWER_NORMS, frames_from_pixel_values
-from team_vla.models.prismatic.stats import resolve_unnorm_key
+from team_vla.models.prismatic.recipe import random_model
+from team_vla.models.prismatic.stats import resolve_unnorm_key, synthetic_libero_stats
 from team_vla.models.prismatic.vision import FusedVisionBackbone
 
 __all__ = ["PrismaticProperties", "ProcessorSlot", "check_load_dtype", "load_checked"]
@@ -61,6 +62,35 @@ class PrismaticProperties:
     def graph_backbone(self) -> LlamaBackbone:
         """The layer stack ``team_vla.compile`` compiles runs of (``span_function``)."""
         return self.language_model.model
+
+    @classmethod
+    def _random_prismatic(
+        cls, config: Any, seed: int, dtype: torch.dtype, device: str | torch.device, fast: bool | None,
+        recipe_name: Callable[[str], str] = lambda name: name,
+    ) -> Any:
+        """``cls(config)`` with the golden recipe's random weights (see
+        :func:`~team_vla.models.prismatic.recipe.random_model`), LIBERO-like statistics and the
+        synthetic processor: both families' ``random``."""
+        model: Any = random_model(lambda: cls(config), seed, dtype, device, fast, recipe_name)  # type: ignore[call-arg]
+        model.norm_stats = synthetic_libero_stats()
+        model._attach_synthetic_processor()
+        return model
+
+    def visual_tokens(self, pixel_values: Tensor, timing: CompressionStats) -> tuple[Tensor, Tensor | None, Tensor, Tensor]:
+        """The towers and the projector on (B, 6 V, S, S) pixel values, timed into ``timing``'s
+        ``vision`` and ``projector`` stages: (the pixel values in the model's device and dtype,
+        the 0-255 frames a method that compares frames reads, recovered before any cast to
+        bf16 (None for other methods), the tower features, the projected patches)."""
+        dev = self.device
+        norms = getattr(getattr(self, "_processor", None), "tower_norms", TOWER_NORMS)
+        needs_frames = self._compressor.needs_frames  # type: ignore[attr-defined]
+        frames = frames_from_pixel_values(pixel_values.to(dev), norms) if needs_frames else None
+        pixel_values = pixel_values.to(device=dev, dtype=self.dtype)
+        with Timer(timing, "vision", dev):
+            features = self.run_graph("vision", self.vision_backbone, pixel_values)  # type: ignore[attr-defined]
+        with Timer(timing, "projector", dev):
+            patches = self.run_graph("projector", self.projector, features)  # type: ignore[attr-defined]
+        return pixel_values, frames, features, patches
 
 
 class ProcessorSlot:
