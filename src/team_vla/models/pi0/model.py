@@ -44,7 +44,7 @@ from team_vla.models.pi0.presets import team_preset
 from team_vla.models.pi0.precision import keeps_float32
 from team_vla.models.pi0.prefix import prefix_layout, prefix_position_ids
 from team_vla.models.pi0.protocol import ACTION_DIM, NormStats, libero_frame, synthetic_norm_stats
-from team_vla.models.pi0.recipe import recipe_tensor
+from team_vla.models.recipe import recipe_tensor
 from team_vla.models.pi0.tokenizer import Pi0Tokenizer, SyntheticTokenizer
 from team_vla.models.pi0.vision import Projector, VisionModel
 from team_vla.models.fast_fill import fill_from_pool, normal_pool

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import zlib
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -20,6 +19,7 @@ from safetensors.torch import save_file
 from torch import Tensor, nn
 
 from team_vla.models.fast_fill import fill_from_pool, normal_pool
+from team_vla.models.recipe import recipe_tensor
 
 __all__ = [
     "recipe_tensor",
@@ -34,23 +34,6 @@ __all__ = [
 GROUPS: tuple[str, ...] = ("vla", "action_head", "proprio_projector")
 
 NamesShapes = dict[str, list[tuple[str, tuple[int, ...]]]]
-
-
-def _seed(name: str, seed: int) -> int:
-    key = name if seed == 0 else f"{name}#seed={seed}"
-    return zlib.crc32(key.encode("utf-8"))
-
-
-def recipe_tensor(name: str, shape: Sequence[int], seed: int = 0) -> Tensor:
-    """One float32 tensor of the golden recipe (``seed=0`` is exactly the README's recipe)."""
-    g = torch.Generator().manual_seed(_seed(name, seed))
-    shape = tuple(int(s) for s in shape)
-    if len(shape) >= 2:
-        fan_in = math.prod(shape[1:]) if len(shape) == 4 else shape[-1]
-        return torch.randn(shape, generator=g) * (1.0 / math.sqrt(fan_in))
-    if name.endswith(".bias"):
-        return 0.02 * torch.randn(shape, generator=g)
-    return 1.0 + 0.1 * torch.randn(shape, generator=g)
 
 
 # Models with more parameters than this get the fast (pool-tiled) random fill by default.

@@ -39,7 +39,7 @@ from team_vla.config import TeamConfig
 from team_vla.models.fast_fill import fill_from_pool, normal_pool
 from team_vla.models.pi0.gemma import PrefixKV
 from team_vla.models.pi0.model import euler_sample, sinusoidal_time_embedding
-from team_vla.models.pi0.recipe import recipe_tensor
+from team_vla.models.recipe import recipe_tensor
 from team_vla.models.smolvla.config import SmolVLAConfig
 from team_vla.models.smolvla.llama import CrossKV, ExpertLlama, PrefixLlama
 from team_vla.models.smolvla.presets import team_preset

@@ -1,4 +1,5 @@
-"""The golden weight recipe (``pi0_golden/README.md``): every tensor from its name and shape.
+"""The golden weight recipe every family's golden data was made with (``oft_golden``,
+``openvla_golden``, ``pi0_golden``, ``smolvla_golden`` READMEs): every tensor from its name and shape.
 
 Each unique parameter gets a fresh generator seeded with ``crc32(name)`` (``seed=0``; other
 seeds append ``#seed=N`` to the name), then ``randn * 1/sqrt(fan_in)`` for matrices and
