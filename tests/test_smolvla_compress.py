@@ -95,33 +95,57 @@ def test_keep_everything_equals_no_method_bit_for_bit(tiny: SmolVLA) -> None:
         assert torch.equal(tiny.sample_actions(**x, num_steps=STEPS), plain)
 
 
-def test_every_registered_method_on_smolvla_is_deterministic_and_batch_equals_singles(tiny: SmolVLA) -> None:
-    """Each method: finite actions that differ from the full model, the same twice after a reset,
-    and a batch of 3 = 3 singles (same kept patches, actions to the float32 reordering bound)."""
+def check_method(model: SmolVLA, name: str, spec: object, x: dict[str, torch.Tensor], plain: torch.Tensor) -> None:
+    """``spec`` on ``model``: finite actions that differ from the full model's, the same twice
+    after a reset, and a batch of 3 = 3 singles (same kept patches, actions to the float32
+    reordering bound)."""
+    with compressed(model, spec):
+        a = model.sample_actions(**x, num_steps=STEPS)
+        kept = model.last_stats.kept_patches
+        model.reset()
+        b = model.sample_actions(**x, num_steps=STEPS)
+        assert torch.equal(a, b), name
+        singles, outs = [], []
+        for i in range(3):
+            model.reset()
+            outs.append(model.sample_actions(**{k: v[i : i + 1] for k, v in x.items()}, num_steps=STEPS))
+            singles += model.last_stats.kept_patches
+        if name not in BATCH_DEPENDENT:
+            assert singles == kept, name
+            for i, out in enumerate(outs):
+                assert rel_l2(out, a[i : i + 1]) <= reorder_bound(model, STEPS), name
+    assert bool(torch.isfinite(a).all()), name
+    if name != "none":
+        assert not torch.allclose(a, plain), f"{name} left the actions unchanged"
+
+
+def test_every_registered_method_runs_on_smolvla(tiny: SmolVLA) -> None:
+    """Each registered method once on a batch of 3 (the full checks of each: the slow test below;
+    TEAM's in the default run)."""
     x = make_inputs(tiny, 3, seed=1)
     plain = tiny.sample_actions(**x, num_steps=STEPS)
-    ran = []
-    for name, spec in method_specs(tiny).items():
+    specs = method_specs(tiny)
+    assert {"team", "none", "fastv", "tome", "sparsevlm", "efficientvla", "random", "uniform"} <= set(specs)
+    for name, spec in specs.items():
         with compressed(tiny, spec):
-            a = tiny.sample_actions(**x, num_steps=STEPS)
-            kept = tiny.last_stats.kept_patches
-            tiny.reset()
-            b = tiny.sample_actions(**x, num_steps=STEPS)
-            assert torch.equal(a, b), name
-            singles, outs = [], []
-            for i in range(3):
-                tiny.reset()
-                outs.append(tiny.sample_actions(**{k: v[i : i + 1] for k, v in x.items()}, num_steps=STEPS))
-                singles += tiny.last_stats.kept_patches
-            if name not in BATCH_DEPENDENT:
-                assert singles == kept, name
-                for i, out in enumerate(outs):
-                    assert rel_l2(out, a[i : i + 1]) <= reorder_bound(tiny, STEPS), name  # batch vs singles: reordered float32 sums (tests/bounds.py)
-        assert bool(torch.isfinite(a).all()), name
-        if name != "none":
-            assert not torch.allclose(a, plain), f"{name} left the actions unchanged"
-        ran.append(name)
-    assert {"team", "none", "fastv", "tome", "sparsevlm", "efficientvla", "random", "uniform"} <= set(ran)
+            out = tiny.sample_actions(**x, num_steps=STEPS)
+            assert tiny.last_stats.seq_len_per_layer, name
+        assert out.shape == plain.shape and bool(torch.isfinite(out).all()), name
+        assert torch.equal(out, plain) == (name == "none"), name
+
+
+def test_team_on_smolvla_is_deterministic_and_batch_equals_singles(tiny: SmolVLA) -> None:
+    x = make_inputs(tiny, 3, seed=1)
+    check_method(tiny, "team", tiny.team_preset("libero_spatial"), x, tiny.sample_actions(**x, num_steps=STEPS))
+
+
+@pytest.mark.slow
+def test_every_registered_method_on_smolvla_is_deterministic_and_batch_equals_singles(tiny: SmolVLA) -> None:
+    """Each method: the checks of :func:`check_method` (16 s for all at load ~10)."""
+    x = make_inputs(tiny, 3, seed=1)
+    plain = tiny.sample_actions(**x, num_steps=STEPS)
+    for name, spec in method_specs(tiny).items():
+        check_method(tiny, name, spec, x, plain)
 
 
 def test_frame_methods_are_refused_with_a_reason(tiny: SmolVLA) -> None:

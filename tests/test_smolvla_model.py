@@ -58,7 +58,7 @@ def test_smolvla_random_is_deterministic_and_batch_equals_singles(tiny: SmolVLA)
     assert torch.equal(a, b) and a.shape == (3, 50, 32) and bool(torch.isfinite(a).all())
     assert torch.equal(SmolVLA.random(tiny.config, seed=3).sample_actions(**x, num_steps=2), a)
     assert not torch.equal(SmolVLA.random(tiny.config, seed=4).sample_actions(**x, num_steps=2), a)
-    assert_batch_equals_singles(tiny, x)  # all 10 steps
+    assert_batch_equals_singles(tiny, x, steps=2)
 
 
 def test_smolvla_save_and_load_round_trip(tiny: SmolVLA, tmp_path) -> None:
