@@ -193,11 +193,14 @@ def step_oft_eager(args: argparse.Namespace, f: StepFile) -> None:
             f.data["rows"] = _oft_rows(specs, samples, traces)
             f.data["rounds_done"] = r + 1 - warmup
             f.write()
-    if deadline.left() > 2 * max(deadline.last, 1.0):  # the kernels, one profiled forward per configuration
-        for row in f.data.get("rows", []):
-            spec = specs[row["config"]]
-            row["sdpa_kernels"] = sdpa_kernels(lambda: harness.run_once(model, spec, frames, proprio, timer))
-            f.write()
+    per_forward = deadline.last / max(len(specs), 1)
+    for row in f.data.get("rows", []):  # the kernels: one profiled forward per configuration, while time is left
+        if deadline.left() < 4 * max(per_forward, 0.5):  # a profiled forward costs a few plain ones
+            f.data["sdpa_kernels_skipped"] = "deadline"
+            break
+        spec = specs[row["config"]]
+        row["sdpa_kernels"] = sdpa_kernels(lambda: harness.run_once(model, spec, frames, proprio, timer))
+        f.write()
     from team_vla import compress
 
     compress(model, None)
@@ -271,7 +274,7 @@ def step_pi0(args: argparse.Namespace, f: StepFile) -> None:
                 f.data["stopped_early"] = f"deadline: {r - warmup} of {repeats} timed rounds"
                 break
             t_round = time.monotonic()
-            for name, (method, drop) in names.items():
+            for name, (method, drop, *_) in names.items():  # (method, drop, tower spec: none here)
                 compress(model, method)
                 model.config = cfg.with_(drop_masked_slots=drop)
                 ms = timer.time_ms(lambda: model.sample_actions(**x))
@@ -289,13 +292,16 @@ def step_pi0(args: argparse.Namespace, f: StepFile) -> None:
                                   for n, s in samples.items()]
                 f.data["rounds_done"] = r + 1 - warmup
                 f.write()
-        if deadline.left() > 2 * max(deadline.last, 1.0):
-            for row in f.data.get("rows", []):
-                method, drop = names[row["config"]]
-                compress(model, method)
-                model.config = cfg.with_(drop_masked_slots=drop)
-                row["sdpa_kernels"] = sdpa_kernels(lambda: model.sample_actions(**x))
-                f.write()
+        per_query = deadline.last / max(len(names), 1)
+        for row in f.data.get("rows", []):
+            if deadline.left() < 4 * max(per_query, 0.5):
+                f.data["sdpa_kernels_skipped"] = "deadline"
+                break
+            method, drop, *_ = names[row["config"]]
+            compress(model, method)
+            model.config = cfg.with_(drop_masked_slots=drop)
+            row["sdpa_kernels"] = sdpa_kernels(lambda: model.sample_actions(**x))
+            f.write()
     compress(model, None)
 
 

@@ -44,7 +44,9 @@ echo "device_dry_run.sh: environment ready in $(( SECONDS - start )) s"
 rm -rf "$OUT"
 window_start=$SECONDS
 # the GPU's caps x 4 and a 30-minute budget: two shared cores are no H100 (it takes ~2 min idle)
-PYTHON="$VENV/bin/python" OMP_NUM_THREADS=${OMP_NUM_THREADS:-2} CAP_SCALE=${CAP_SCALE:-4} \
+# one OpenMP thread: on a shared, loaded machine two spin-waiting threads made the tiny forward
+# ~20x slower (1-5 s instead of 0.1 s, measured here at load 14-90)
+PYTHON="$VENV/bin/python" OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} CAP_SCALE=${CAP_SCALE:-4} \
     bash benchmarks/gpu_window.sh --device cpu --config tiny --out "$OUT" --budget "${DRY_RUN_BUDGET:-1800}"
 "$VENV/bin/python" - "$OUT" <<'PY'
 import json, sys
@@ -52,7 +54,7 @@ from pathlib import Path
 out = Path(sys.argv[1])
 env = json.loads((out / "env.json").read_text())["versions"]
 assert env["python"].startswith("3.12") and env["torch"].startswith("2.11."), env
-assert env["simplejpeg"] is None, "simplejpeg must come from the carried wheel, not the environment"
+assert env["simplejpeg"] is not None, "the carried simplejpeg wheel was not installed (the venv has none: checked above)"
 bad = {}
 for step in ("env", "oft_eager", "oft_graphs", "oft_compile", "pi0", "openvla"):
     status = json.loads((out / f"{step}.json").read_text())["status"]
