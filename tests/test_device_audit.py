@@ -18,6 +18,7 @@ import pytest
 import torch
 
 import team_vla
+import team_vla.methods
 from team_vla.compress.api import registry
 from team_vla.models.pi0.config import Pi0Config
 from team_vla.models.pi0.model import Pi0
@@ -27,7 +28,7 @@ from methods_helpers import INSTRUCTIONS, frames, small_model
 
 OFT_DEPTH = 4
 PI0_DEPTH = 2
-METHODS = sorted(registry())  # "none" included
+METHODS = sorted(team_vla.methods.available())  # every registered method, "none" included
 #: methods that compare camera frames across queries: pi0 passes none (attaching them raises)
 NEEDS_FRAMES = ("vla_cache", "specprune")
 
