@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import importlib
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Protocol, Union
 
 from team_vla.compress.base import Compressor
-from team_vla.compress.towers import KEEP, TowerSpec, compress_towers
+from team_vla.compress.towers import KEEP, TowerSpec, compress_towers, load_builtin_methods
 
 #: a registered name, a preset name, an options object, a ready compressor, or None
 MethodSpec = Union[str, Compressor, None, Any]
@@ -60,7 +59,6 @@ class MethodEntry:
 
 
 _REGISTRY: dict[str, MethodEntry] = {}
-_LOADED = False
 
 
 def register_method(
@@ -78,10 +76,7 @@ def register_method(
 
 def registry() -> dict[str, MethodEntry]:
     """All registered methods (importing ``team_vla.methods`` registers the built-in ones)."""
-    global _LOADED
-    if not _LOADED:
-        importlib.import_module("team_vla.methods")
-        _LOADED = True
+    load_builtin_methods()
     return dict(_REGISTRY)
 
 

@@ -245,12 +245,18 @@ def register_tower_method(name: str, options: type, build: Callable[[Any], Tower
     _TOWER_REGISTRY[name] = TowerEntry(name, options, build, summary)
 
 
-def tower_registry() -> dict[str, TowerEntry]:
-    """All registered tower methods (importing ``team_vla.methods`` registers the built-in ones)."""
+def load_builtin_methods() -> None:
+    """Import ``team_vla.methods`` once: it registers the built-in methods of both stages
+    (the language side's and the towers'), whichever registry is asked first."""
     global _LOADED
     if not _LOADED:
         importlib.import_module("team_vla.methods")
         _LOADED = True
+
+
+def tower_registry() -> dict[str, TowerEntry]:
+    """All registered tower methods (importing ``team_vla.methods`` registers the built-in ones)."""
+    load_builtin_methods()
     return dict(_TOWER_REGISTRY)
 
 

@@ -3,12 +3,12 @@ top-k with a stable tie-break, and keeping a chosen visual subset (roles from th
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
 
-from team_vla.compress.base import SequenceState
+from team_vla.compress.base import Compressor, SequenceState, Timer
 from team_vla.compress.layout import Role, TokenLayout, gather_tokens, scatter_where
 
 #: query rows a method may score visual tokens with
@@ -105,3 +105,18 @@ def visual_in_view_order(layout: TokenLayout) -> tuple[Tensor, Tensor]:
     flat = flat.masked_fill(~valid, torch.iinfo(torch.long).max)
     order = flat.argsort(dim=1, stable=True)
     return torch.gather(vis_pos, 1, order), torch.gather(valid, 1, order)
+
+
+def keep_before_layer0(
+    method: Compressor, state: SequenceState, keep: int, choose: Callable[[Tensor, int], Tensor]
+) -> SequenceState:
+    """Keep ``keep`` visual tokens before layer 0, the one cut of random and uniform:
+    ``choose(valid, n)`` marks the kept slots of the view-ordered visual positions
+    (:func:`visual_in_view_order`; ``n`` slots, ``valid`` the real ones); the choice is timed
+    as ``method.select`` and the kept counts per view recorded for the method's stats."""
+    with Timer(method.stats, "method.select", state.hidden.device):
+        vis_pos, valid = visual_in_view_order(state.layout)
+        n = vis_pos.shape[1]
+        out = state if keep >= n else keep_visual(state, vis_pos, choose(valid, n) & valid)
+    method.stats.defer("visual_after_stage1", out.layout.visual_per_view())
+    return out

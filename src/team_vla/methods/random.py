@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import torch
 
 from team_vla.compress.api import register_method
-from team_vla.compress.base import Compressor, SequenceState, Timer
+from team_vla.compress.base import Compressor, SequenceState
 from team_vla.compress.layout import Role
-from team_vla.methods.common import keep_visual, visual_in_view_order
+from team_vla.methods.common import keep_before_layer0
 from team_vla.methods.options import MethodOptions, check_int
 
 #: TEAM's paper-average stage-1 count (196 of 512), the default floor budget
@@ -54,23 +54,17 @@ class RandomCompressor(Compressor):
         self._generator = None
 
     def before_backbone(self, state: SequenceState) -> SequenceState:
-        with Timer(self.stats, "method.select", state.hidden.device):
-            vis_pos, valid = visual_in_view_order(state.layout)
-            n = vis_pos.shape[1]
-            if self.keep >= n:
-                out = state
-            else:
-                if self._generator is None:
-                    self._generator = torch.Generator().manual_seed(self.options.seed)
-                slots = torch.zeros_like(valid)
-                counts = state.layout.known_host().count(Role.VISUAL)
-                for b in range(slots.shape[0]):  # one draw per sample, in order
-                    count = counts[b]
-                    chosen = torch.randperm(count, generator=self._generator)[: self.keep]
-                    slots[b, chosen.to(slots.device)] = True
-                out = keep_visual(state, vis_pos, slots)
-        self.stats.defer("visual_after_stage1", out.layout.visual_per_view())
-        return out
+        def choose(valid: torch.Tensor, n: int) -> torch.Tensor:
+            if self._generator is None:
+                self._generator = torch.Generator().manual_seed(self.options.seed)
+            slots = torch.zeros_like(valid)
+            counts = state.layout.known_host().count(Role.VISUAL)
+            for b in range(slots.shape[0]):  # one draw per sample, in order
+                chosen = torch.randperm(counts[b], generator=self._generator)[: self.keep]
+                slots[b, chosen.to(slots.device)] = True
+            return slots
+
+        return keep_before_layer0(self, state, self.keep, choose)
 
 
 register_method("random", RandomOptions, RandomCompressor, "keep a random subset of `keep` visual tokens before layer 0")

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import torch
 
 from team_vla.compress.api import register_method
-from team_vla.compress.base import Compressor, SequenceState, Timer
-from team_vla.methods.common import evenly_spaced, keep_visual, visual_in_view_order
+from team_vla.compress.base import Compressor, SequenceState
+from team_vla.methods.common import evenly_spaced, keep_before_layer0
 from team_vla.methods.options import MethodOptions, check_int
 from team_vla.methods.random import FLOOR_KEEP
 
@@ -43,17 +43,12 @@ class UniformCompressor(Compressor):
         self.keep = options.keep if options.keep is not None else FLOOR_KEEP
 
     def before_backbone(self, state: SequenceState) -> SequenceState:
-        with Timer(self.stats, "method.select", state.hidden.device):
-            vis_pos, valid = visual_in_view_order(state.layout)
-            n = vis_pos.shape[1]
-            if self.keep >= n:
-                out = state
-            else:
-                slots = torch.zeros_like(valid)
-                slots[:, evenly_spaced(n, self.keep).to(slots.device)] = True
-                out = keep_visual(state, vis_pos, slots & valid)
-        self.stats.defer("visual_after_stage1", out.layout.visual_per_view())
-        return out
+        def choose(valid: torch.Tensor, n: int) -> torch.Tensor:
+            slots = torch.zeros_like(valid)
+            slots[:, evenly_spaced(n, self.keep).to(slots.device)] = True
+            return slots
+
+        return keep_before_layer0(self, state, self.keep, choose)
 
 
 register_method("uniform", UniformOptions, UniformCompressor, "keep `keep` evenly spaced visual tokens before layer 0")

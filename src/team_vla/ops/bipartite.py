@@ -72,9 +72,7 @@ def bipartite_soft_matching(metric: Tensor, r: int, protected: int = 0) -> Match
     a_idx = torch.arange(0, n, 2, device=dev)
     b_idx = torch.arange(1, n, 2, device=dev)
     if r == 0:
-        order = torch.arange(n, device=dev).expand(b, n)
-        empty = torch.zeros(b, 0, dtype=torch.long, device=dev)
-        return Matching(empty, empty, order)
+        return _no_merge(b, n, dev)
     m = metric.float()
     m = m / m.norm(dim=-1, keepdim=True)
     scores = m[:, a_idx] @ m[:, b_idx].transpose(1, 2)  # (B, Na, Nb)
@@ -130,9 +128,7 @@ def grid_dst_matching(
     r = max(0, min(int(r), int(src_idx.shape[0])))
     prefix = torch.arange(offset, device=dev).expand(b, offset)
     if r == 0:
-        order = torch.arange(n, device=dev).expand(b, n)
-        empty = torch.zeros(b, 0, dtype=torch.long, device=dev)
-        return Matching(empty, empty, order)
+        return _no_merge(b, n, dev)
     m = metric.float()
     m = m / m.norm(dim=-1, keepdim=True)
     scores = m[:, src_idx] @ m[:, dst_idx].transpose(1, 2)
@@ -183,3 +179,9 @@ def slot_map(matching: Matching, n: int) -> Tensor:
     if matching.src.shape[1]:
         new.scatter_(1, matching.src, torch.gather(new, 1, matching.dst))
     return new
+
+
+def _no_merge(b: int, n: int, device: torch.device) -> Matching:
+    """The matching that merges nothing: every token keeps its place."""
+    empty = torch.zeros(b, 0, dtype=torch.long, device=device)
+    return Matching(empty, empty, torch.arange(n, device=device).expand(b, n))
