@@ -112,10 +112,12 @@ def check_method_args(args: argparse.Namespace) -> dict[str, Any]:
     except ValueError as e:
         raise CliError(f"--option: {e}") from None
     if args.preset is not None:
-        if args.method != "team":
-            raise CliError("--preset only applies to --method team")
-        if args.preset not in PRESETS:
-            raise CliError(f"--preset {args.preset!r}: expected one of {', '.join(PRESETS)}")
+        entry = methods[args.method]
+        if entry.preset is None:
+            with_presets = [name for name, e in methods.items() if e.preset is not None]
+            raise CliError(f"--preset only applies to --method {' or '.join(with_presets)}")
+        if args.preset not in entry.preset_names:
+            raise CliError(f"--preset {args.preset!r}: expected one of {', '.join(entry.preset_names)}")
     return options
 
 

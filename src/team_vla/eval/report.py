@@ -169,9 +169,8 @@ def _fmt(x: float | int | None, spec: str) -> str:
 
 
 def _method_label(run: dict[str, Any]) -> str:
-    if run["method"] == "team":
-        return f"team ({run['preset']})" if run["preset"] else "team"
-    return run["method"]
+    """The method, with the preset it ran (a method with presets: TEAM)."""
+    return f"{run['method']} ({run['preset']})" if run.get("preset") else run["method"]
 
 
 _COMPARISON_HEADER = (
