@@ -24,7 +24,8 @@ class ErrorLog(logging.Handler):
 
 
 @contextmanager
-def serving(app: Any, ws_options: dict[str, Any] | None = None) -> Iterator[tuple[str, ErrorLog]]:
+def serving(app: Any, ws_options: dict[str, Any] | None = None,
+            header_timeout_s: float = 5.0) -> Iterator[tuple[str, ErrorLog]]:
     """``app`` served on a free 127.0.0.1 port with ``team-vla serve``'s protocol class:
     yields ``("127.0.0.1:PORT", the error log)``; stops the server afterwards."""
     import uvicorn
@@ -34,7 +35,7 @@ def serving(app: Any, ws_options: dict[str, Any] | None = None) -> Iterator[tupl
     errors = ErrorLog()
     logging.getLogger().addHandler(errors)
     sock = bind("127.0.0.1", 0)
-    config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on", http=timed_protocol(5.0),
+    config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on", http=timed_protocol(header_timeout_s),
                             **(ws_options or {}))
     srv = uvicorn.Server(config)
     thread = threading.Thread(target=srv.run, kwargs={"sockets": [sock]}, daemon=True)

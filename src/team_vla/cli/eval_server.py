@@ -28,15 +28,36 @@ def check_eval_server_args(args: Any) -> None:
                        f"{args.compile}' (its /info names the mode)")
     for url in getattr(args, "servers", None) or [args.server]:
         parts = urlsplit(url if "://" in url else f"http://{url}")
-        if parts.scheme not in ("http", "https") or not parts.hostname:
-            raise CliError(f"--server {url!r}: expected a URL like http://127.0.0.1:8777")
+        if parts.scheme not in ("http", "https", "ws", "wss") or not parts.hostname:
+            raise CliError(f"--server {url!r}: expected a URL like http://127.0.0.1:8777 (our JSON protocol) or "
+                           "ws://127.0.0.1:8000 (the openpi websocket protocol)")
+        if parts.scheme in ("ws", "wss") and args.unnorm_key is not None:
+            raise CliError("--unnorm-key does not apply to an openpi server (--server ws://...): its policy carries "
+                           "its own statistics")
 
 
-def remote_policy_from_args(args: Any, suite: str) -> RemotePolicy:
+def _openpi_policy(args: Any, token: str | None) -> Any:
+    """An openpi-protocol server (``ws://``) as the policy, its token sent as ``Api-Key``."""
+    from team_vla.serve.ws_client import OpenpiRemotePolicy, OpenpiServerError
+
+    if len(getattr(args, "servers", None) or [args.server]) > 1:
+        raise CliError("--server ws://...: one openpi server per run")
+    try:
+        policy = OpenpiRemotePolicy(args.server, api_key=token)
+    except OpenpiServerError as e:
+        raise CliError(f"--server {args.server}: {e}") from e
+    if args.method not in ("team", policy.info.method):
+        raise CliError(f"--method {args.method}: the server runs method {policy.info.method!r}")
+    return policy
+
+
+def remote_policy_from_args(args: Any, suite: str) -> Any:
     """The policy of ``team-vla eval --server URL [--token-file F] [--unnorm-key K]``."""
     from team_vla.serve.server import read_token
 
     token = read_token(args.token_file) if args.token_file is not None else None
+    if urlsplit(args.server).scheme in ("ws", "wss"):
+        return _openpi_policy(args, token)
     policies = []
     for url in getattr(args, "servers", None) or [args.server]:
         try:

@@ -31,6 +31,14 @@ def register(sub: Any) -> None:
 
     model.add_argument("--random-model", metavar="NAME", help=random_model_help())
     add_family_argument(p)
+    p.add_argument("--protocol", default=None, choices=("json", "openpi"),
+                   help="wire protocol: 'json' (POST /act, the OFT / OpenVLA deploy.py payloads; their default) or "
+                   "'openpi' (the openpi websocket protocol, openpi_client.WebsocketClientPolicy's; the default for "
+                   "pi0 / pi0.5; docs/serve.md)")
+    p.add_argument("--idle-timeout-s", type=float, default=600.0,
+                   help="openpi protocol: a connection that sends no whole frame this long is closed (default 600)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="pi0: the seed every episode's noise generator starts from (default 0)")
     p.add_argument("--method", default="team",
                    help="compression method: 'team' (default), 'none', or any of team_vla.methods.available()")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
@@ -110,7 +118,10 @@ def validate_serve_args(args: argparse.Namespace) -> Any:
     if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
         raise CliError(f"--dtype {args.dtype!r}: expected bfloat16, float32 or float16")
     spec = policy_spec(args, args.suite, options)
-    check_served(spec.entry)
+    protocol = args.protocol or ("openpi" if spec.entry.wire == OPENPI_WIRE else "json")
+    check_served(spec.entry, protocol)
+    if not 0 <= args.seed < 2**63:
+        raise CliError(f"--seed {args.seed}: expected 0..2**63-1")
     if not 0 <= args.port <= 65535:
         raise CliError(f"--port {args.port}: expected 0..65535")
     if not 1 <= args.max_batch <= MAX_BATCH:
@@ -136,6 +147,7 @@ def validate_serve_args(args: argparse.Namespace) -> Any:
         ("--header-timeout-s", args.header_timeout_s, 0.1, 3600.0),
         ("--body-timeout-s", args.body_timeout_s, 0.1, 3600.0),
         ("--drain-s", args.drain_s, 0.0, 3600.0),
+        ("--idle-timeout-s", args.idle_timeout_s, 0.1, 86_400.0),
     ):
         if not low <= value <= high:  # NaN fails too
             raise CliError(f"{name} {value:g}: expected {low:g}..{high:g}")
@@ -147,17 +159,28 @@ def validate_serve_args(args: argparse.Namespace) -> Any:
         max_queue=args.max_queue, request_timeout_s=args.request_timeout_s, max_episodes=args.max_episodes,
         state_bytes=int(args.state_mb * 2**20), state_ttl_s=args.state_ttl_s, workers=args.workers,
         header_timeout_s=args.header_timeout_s, body_timeout_s=args.body_timeout_s, drain_s=args.drain_s,
+        protocol=protocol, idle_timeout_s=args.idle_timeout_s, seed=args.seed,
     )
 
 
-def check_served(entry: Any) -> None:
-    """A family whose wire payload this server does not speak yet is refused by name."""
+#: the family wire whose models speak the openpi websocket protocol (``--protocol openpi``)
+OPENPI_WIRE = "pi0"
+
+
+def check_served(entry: Any, protocol: str = "json") -> None:
+    """A family whose wire payload this server does not speak (in ``protocol``) is refused by name."""
     from team_vla.cli.common import CliError
     from team_vla.serve.payloads import PAYLOADS
 
+    if protocol == "openpi":
+        if entry.wire != OPENPI_WIRE:
+            raise CliError(f"--protocol openpi: the openpi protocol serves pi0 / pi0.5 (--model pi0|pi05); --model "
+                           f"{entry.name} speaks its deploy.py JSON payload (--protocol json)")
+        return
     if entry.wire not in PAYLOADS:
-        raise CliError(f"--model {entry.name}: team-vla serve has no '{entry.wire}' payload yet "
-                       f"(it serves {', '.join(PAYLOADS)})")
+        hint = " (pi0 / pi0.5: --protocol openpi, the openpi websocket protocol)" if entry.wire == OPENPI_WIRE else ""
+        raise CliError(f"--protocol json --model {entry.name}: team-vla serve has no '{entry.wire}' JSON payload yet "
+                       f"(it serves {', '.join(PAYLOADS)}){hint}")
 
 
 def _warn(message: str) -> None:
@@ -176,4 +199,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         import uvicorn  # noqa: F401
     except ImportError as e:
         raise CliError(f"team-vla serve needs FastAPI and uvicorn ({e}): pip install 'team-vla[serve]'") from e
+    if opts.protocol == "openpi":
+        try:
+            import websockets  # noqa: F401  (uvicorn's websocket protocol)
+        except ImportError as e:
+            raise CliError(f"--protocol openpi needs the websockets library ({e}): pip install 'team-vla[serve]'") from e
+        from team_vla.serve.openpi_server import serve_openpi
+
+        return serve_openpi(spec, opts)
     return serve(spec, opts)

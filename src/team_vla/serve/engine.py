@@ -491,12 +491,14 @@ class Batcher:
             return
         try:
             answers, live = self._forward(live)
-        except Exception:
+        except Exception as err:
             if len(live) > 1:  # one poisoned sample must not fail the others: retry one by one
                 for item in live:
                     self._run_alone(item)
-                return
-            self._fail(live[0])
+            elif isinstance(err, RequestError):  # the engine refused it (e.g. pi0's episode noise is gone)
+                live[0].future.set_exception(err)
+            else:
+                self._fail(live[0])
             return
         for item, answer in zip(live, answers):
             item.future.set_result(answer)
@@ -517,6 +519,9 @@ class Batcher:
     def _run_alone(self, item: _Item) -> None:
         try:
             answers, live = self._forward([item])
+        except RequestError as err:  # the engine refused this request (e.g. pi0's episode noise is gone)
+            item.future.set_exception(err)
+            return
         except Exception:
             self._fail(item)
             return

@@ -40,13 +40,10 @@ class ServerProcess:
         if not self._listening.wait(START_TIMEOUT_S) or not self.url:
             self.kill()
             raise RuntimeError(f"server did not start: {''.join(self.stderr)[-2000:]}")
-        from team_vla.serve import PolicyClient
-
-        client = PolicyClient(self.url, token=token, timeout=10)
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:  # the socket listens before uvicorn serves: wait for a first answer
             try:
-                client.health()
+                self._health(token)
                 break
             except Exception:
                 if time.monotonic() > deadline or self.proc.poll() is not None:
@@ -54,11 +51,28 @@ class ServerProcess:
                     raise
                 time.sleep(0.2)
 
+    @property
+    def http_url(self) -> str:
+        """The server's HTTP address (``url`` is ``ws://...`` for the openpi protocol)."""
+        return self.url.replace("ws://", "http://", 1)
+
+    def _health(self, token: str | None) -> None:
+        if self.url.startswith("ws://"):  # the openpi protocol: GET /healthz answers OK
+            import urllib.request
+
+            with urllib.request.urlopen(self.http_url + "/healthz", timeout=10) as resp:
+                if resp.status != 200:
+                    raise RuntimeError(f"/healthz answered {resp.status}")
+            return
+        from team_vla.serve import PolicyClient
+
+        PolicyClient(self.url, token=token, timeout=10).health()
+
     def _drain(self, stream: Any, sink: list[str], watch: bool) -> None:
         for line in stream:
             sink.append(line)
             if watch:
-                m = re.search(r"listening on (http://127\.0\.0\.1:\d+)", line)
+                m = re.search(r"listening on ((?:http|ws)://127\.0\.0\.1:\d+)", line)
                 if m:
                     self.url = m.group(1)
                     self._listening.set()

@@ -65,6 +65,9 @@ class ServeOptions:
     header_timeout_s: float = DEFAULT_HEADER_TIMEOUT_S
     body_timeout_s: float = DEFAULT_BODY_TIMEOUT_S
     drain_s: float = DEFAULT_DRAIN_S
+    protocol: str = "json"  # "openpi": the openpi websocket protocol (pi0 / pi0.5; team_vla.serve.websocket)
+    idle_timeout_s: float = 600.0  # openpi protocol: a connection without a whole frame this long is closed
+    seed: int = 0  # pi0: every episode's noise generator starts from this seed
 
 
 def server_info(policy: Any, engine: Any, opts: ServeOptions, family: str = "oft") -> dict[str, Any]:
@@ -189,6 +192,10 @@ def timed_protocol(header_timeout_s: float) -> type:
                 pass
             self.transport.close()
 
+        def handle_websocket_upgrade(self, event: Any) -> None:
+            self._disarm()  # the websocket has its own idle bound; the head deadline would close it
+            super().handle_websocket_upgrade(event)
+
         def _head_timed_out(self) -> None:
             self._head_timer = None
             if not self._in_request() and not self.transport.is_closing():
@@ -217,8 +224,6 @@ def _server_class() -> type:
 def serve(spec: Any, opts: ServeOptions, log: Any = None) -> int:
     """Load the policy ``spec`` describes (compiled and warmed up with ``spec.compile``, each
     step told to ``log``), then serve it until SIGTERM/SIGINT; returns the exit status."""
-    import uvicorn
-
     from team_vla.families import build_policy
     from team_vla.serve.app import create_app
     from team_vla.serve.engine import Batcher, Engine, Sessions
@@ -234,21 +239,31 @@ def serve(spec: Any, opts: ServeOptions, log: Any = None) -> int:
     info = {**server_info(policy, engine, opts, str(spec.family)), **preparer.describe()}
     app = create_app(batcher, info, preparer, token=opts.token, max_body=opts.max_body,
                      body_timeout_s=opts.body_timeout_s, workers=opts.workers, drain_s=opts.drain_s)
-    sock = bind(opts.host, opts.port)
-    host, port = sock.getsockname()[:2]
-    shown = f"[{host}]" if ":" in host else host
-    if opts.host not in LOOPBACK and opts.token is None:
-        say(f"warning: serving on {opts.host} without --token-file: anyone who reaches this port can drive the robot")
-    say(
+    banner = (
         f"team-vla serve: {policy.info.model_id}, method {policy.info.method}, {policy.info.dtype} on "
         f"{policy.info.device}, max batch {opts.max_batch}, max wait {opts.max_wait_ms:g} ms, "
         f"image mode {opts.image_mode}{', token required' if opts.token else ''}"
         + (f", compiled ({spec.compile})" if spec.compile else ", eager")
     )
-    print(f"team-vla serve: listening on http://{shown}:{port}", flush=True)
+    return run_app(app, opts, banner, say)
+
+
+def run_app(app: Any, opts: ServeOptions, banner: str, say: Any, scheme: str = "http",
+            ws_options: dict[str, Any] | None = None) -> int:
+    """Bind, say ``banner``, serve ``app`` on uvicorn until SIGTERM/SIGINT (the drain, a second
+    signal exits at once); ``ws_options``: uvicorn's websocket settings (``ws_max_size``...)."""
+    import uvicorn
+
+    sock = bind(opts.host, opts.port)
+    host, port = sock.getsockname()[:2]
+    shown = f"[{host}]" if ":" in host else host
+    if opts.host not in LOOPBACK and opts.token is None:
+        say(f"warning: serving on {opts.host} without --token-file: anyone who reaches this port can drive the robot")
+    say(banner)
+    print(f"team-vla serve: listening on {scheme}://{shown}:{port}", flush=True)
     config = uvicorn.Config(
         app, log_level="warning", access_log=False, timeout_graceful_shutdown=opts.drain_s, lifespan="on",
-        http=timed_protocol(opts.header_timeout_s),
+        http=timed_protocol(opts.header_timeout_s), **(ws_options or {}),
     )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     server = _server_class()(config)

@@ -480,6 +480,7 @@ class Pi0(CompressorHost, TowerHost, nn.Module):
         state: Any,
         rotate: bool = True,
         generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
     ) -> np.ndarray:
         """LIBERO actions (H, 7) float64 (or (B, H, 7)) from env frames, task text and raw state.
 
@@ -489,8 +490,11 @@ class Pi0(CompressorHost, TowerHost, nn.Module):
                 batch: a list of such lists. Missing camera slots are masked.
             instruction: the task text (str) or one per sample.
             state: raw ``(8,)`` or ``(B, 8)``: eef pos, axis-angle, gripper qpos.
+            noise: (B, H, action_dim) the flow's t = 1 sample (a server draws each row from
+                its episode's generator, so that a batch gets what single calls would);
+                None draws it from ``generator``.
         """
-        return _predict_action_impl(self, frames, instruction, state, rotate, generator)
+        return _predict_action_impl(self, frames, instruction, state, rotate, generator, noise)
 
     @torch.inference_mode()
     def sample_actions(
@@ -573,6 +577,7 @@ def _predict_action_impl(
     state: Any,
     rotate: bool = True,
     generator: torch.Generator | None = None,
+    noise: Tensor | None = None,
 ) -> np.ndarray:
     cfg = model.config
     if not isinstance(model.norm_stats, NormStats):
@@ -599,7 +604,8 @@ def _predict_action_impl(
     else:
         tokens, token_masks, instr = model.tokenizer.encode(texts, style="lerobot_pi0" if conv.pipeline == "lerobot" else "openpi")
     norm_state = torch.from_numpy(norm)
-    actions = model.sample_actions(images, masks, tokens, token_masks, norm_state, instruction_mask=instr, generator=generator)
+    actions = model.sample_actions(images, masks, tokens, token_masks, norm_state, instruction_mask=instr, generator=generator,
+                                   noise=noise)
     out = model.norm_stats.unnormalize_actions(actions.float().cpu().numpy())
     if conv.delta_actions:  # deltas back to absolute: openpi's extra_delta_transform, LeRobot's relative actions
         mask = np.asarray(conv.delta_mask)
