@@ -20,6 +20,17 @@ fixed number of requests, a per-request timeout and a ``--deadline-s`` for the w
     python benchmarks/serve_load.py --checkpoint /data/openvla-7b-oft-finetuned-libero-spatial --dtype bfloat16
 
 p99 over C x R requests per setting is close to the maximum when C x R is small.
+
+``--protocol openpi`` (pi0 / pi0.5, default model ``pi05-tiny``): the same settings over the
+openpi websocket protocol, each client one connection (one episode), its frames prepared as
+openpi's LIBERO client does (rotated 180, ``resize_with_pad`` 224). The one-at-a-time
+baseline is what openpi's own server does (its handler runs ``policy.infer`` on the event
+loop: one observation at a time, whatever the connections). Answers of a forward of one
+are checked bit for bit against a local ``predict_action`` with the episode's seed-0 noise
+stream; those of larger batches are reported (their float32 rounding differs, and a
+random-weight flow amplifies it).
+
+    python benchmarks/serve_load.py --protocol openpi --json docs/serve_load_openpi.json
 """
 
 from __future__ import annotations
@@ -136,6 +147,142 @@ def run_setting(args: argparse.Namespace, setting: tuple[str, str, int, int], de
     }
 
 
+def openpi_observation(client: int, step: int, size: int) -> dict[str, Any]:
+    """A distinct observation per (client, step), as openpi's LIBERO client sends it."""
+    from team_vla.models.pi0.protocol import libero_frame
+
+    rng = np.random.default_rng([client + 1, step])
+    raw = [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(2)]
+    return {"observation/image": libero_frame(raw[0], 224), "observation/wrist_image": libero_frame(raw[1], 224),
+            "observation/state": rng.normal(size=8), "prompt": f"robot {client}: pick up the object number {step}"}
+
+
+class OpenpiConnection:
+    """One websocket connection speaking the openpi protocol (our codec, the websockets library)."""
+
+    def __init__(self, url: str, timeout_s: float) -> None:
+        from websockets.sync.client import connect
+
+        from team_vla.serve.msgpack_wire import unpack
+
+        self.timeout_s = timeout_s
+        self.conn = connect(url, compression=None, max_size=None, open_timeout=60).__enter__()
+        self.metadata = unpack(self.conn.recv(timeout=60), 2**26)
+        self.last_stats: dict[str, Any] = {}
+
+    def infer(self, obs: dict[str, Any]) -> np.ndarray:
+        from team_vla.serve.msgpack_wire import pack, unpack
+
+        self.conn.send(pack(obs))
+        reply = self.conn.recv(timeout=self.timeout_s)
+        if isinstance(reply, str):
+            raise RuntimeError(reply)
+        answer = unpack(reply, 2**26)
+        self.last_stats = answer.get("team_vla", {})
+        return np.asarray(answer["actions"])
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def run_setting_openpi(args: argparse.Namespace, setting: tuple[str, str, int, int], deadline: float,
+                       observations: dict[tuple[int, int], dict[str, Any]]) -> dict[str, Any]:
+    """``run_setting`` over the openpi protocol: one connection (episode) per client."""
+    name, method, max_batch, workers = setting
+    model = ["--checkpoint", args.checkpoint] if args.checkpoint else ["--random-model", args.random_model]
+    extra = ["--dtype", args.dtype] if args.dtype else []
+    server = ServerProcess(
+        *model, "--method", method, "--suite", args.suite, "--device", args.device, *extra,
+        "--max-batch", str(max_batch), "--max-wait-ms", str(args.max_wait_ms), "--workers", str(workers),
+        "--max-queue", str(max(64, args.clients * 2)),
+    )
+    answers: dict[tuple[int, int], np.ndarray] = {}
+    batch_of: dict[tuple[int, int], int] = {}
+    latencies: list[float] = []
+    errors: list[str] = []
+    lock = threading.Lock()
+    wall = 0.0
+    try:
+        warm = OpenpiConnection(server.url, args.timeout_s)
+        for _ in range(2):
+            warm.infer(openpi_observation(-1, 0, args.image_size))
+        warm.close()
+        start = threading.Barrier(args.clients + 1)
+
+        def robot(c: int) -> None:
+            conn = OpenpiConnection(server.url, args.timeout_s)
+            start.wait()
+            try:
+                for r in range(args.requests):
+                    if time.monotonic() > deadline:
+                        with lock:
+                            errors.append(f"client {c}: deadline reached before request {r}")
+                        return
+                    t0 = time.perf_counter()
+                    try:
+                        chunk = conn.infer(observations[(c, r)])
+                    except Exception as e:  # noqa: BLE001 - counted and reported
+                        with lock:
+                            errors.append(f"client {c} request {r}: {e}")
+                        return
+                    ms = (time.perf_counter() - t0) * 1e3
+                    with lock:
+                        answers[(c, r)] = chunk
+                        latencies.append(ms)
+                        batch_of[(c, r)] = int(conn.last_stats.get("batch_size", 0))
+            finally:
+                conn.close()
+
+        threads = [threading.Thread(target=robot, args=(c,), daemon=True) for c in range(args.clients)]
+        for t in threads:
+            t.start()
+        start.wait()
+        t0 = time.perf_counter()
+        for t in threads:
+            t.join(max(0.0, deadline - time.monotonic()) + args.timeout_s)
+        wall = time.perf_counter() - t0
+    finally:
+        code = server.terminate()
+    lat = np.asarray(latencies)
+    return {
+        "setting": name, "method": method, "workers": workers, "max_batch": max_batch, "requests": len(latencies),
+        "errors": errors, "server_exit": code, "wall_s": wall,
+        "throughput_rps": len(latencies) / wall if wall > 0 else 0.0,
+        "latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
+                       "p99": float(np.percentile(lat, 99)) if lat.size else None,
+                       "mean": float(lat.mean()) if lat.size else None},
+        "mean_batch": float(np.mean(list(batch_of.values()))) if batch_of else None,
+        "_answers": answers, "_batch_of": batch_of,
+    }
+
+
+def check_openpi(args: argparse.Namespace, runs: list[dict[str, Any]],
+                 observations: dict[tuple[int, int], dict[str, Any]], method: str, policy: Any) -> float:
+    """Answers of a forward of one equal the episode's local seed-0 stream bit for bit (raises
+    otherwise); returns the largest |served - local| over the batched answers."""
+    import torch
+
+    worst = 0.0
+    mine = [s for s in runs if s["method"] == method]
+    for c in range(args.clients):
+        policy.reset()
+        gen = torch.Generator().manual_seed(0)
+        for r in range(args.requests):
+            o = observations[(c, r)]
+            local = policy.model.predict_action([o["observation/image"], o["observation/wrist_image"]], o["prompt"],
+                                                o["observation/state"], rotate=False, generator=gen)
+            for s in mine:
+                got = s["_answers"].get((c, r))
+                if got is None:
+                    raise SystemExit(f"{s['setting']}: no answer for client {c} request {r}")
+                if s["_batch_of"][(c, r)] == 1 and not np.array_equal(got, local):
+                    raise SystemExit(f"{s['setting']} client {c} request {r}: a forward of one differs from the "
+                                     f"local call by {np.abs(got - local).max():.3g}")
+                if s["_batch_of"][(c, r)] > 1:
+                    worst = max(worst, float(np.abs(got - local).max()))
+    return worst
+
+
 def reference_policy(args: argparse.Namespace, method: str) -> Any:
     """The served policy, built in this process (after the servers stopped: one model in memory)."""
     from team_vla.families import PolicySpec, build_policy
@@ -191,7 +338,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     model = parser.add_mutually_exclusive_group()
     model.add_argument("--checkpoint", default=None, help="real weights (default: the tiny random model)")
-    model.add_argument("--random-model", default="tiny")
+    model.add_argument("--random-model", default=None, help="default: tiny (json), pi05-tiny (openpi)")
+    parser.add_argument("--protocol", choices=("json", "openpi"), default="json",
+                        help="json: POST /act (OFT); openpi: the openpi websocket protocol (pi0 / pi0.5)")
     parser.add_argument("--method", default="team", help="the method of the settings beside the baseline")
     parser.add_argument("--suite", default="libero_spatial")
     parser.add_argument("--device", default="cpu")
@@ -207,14 +356,19 @@ def main() -> None:
     parser.add_argument("--deadline-s", type=float, default=1800.0, help="for the whole run")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
+    if args.random_model is None and args.checkpoint is None:
+        args.random_model = "pi05-tiny" if args.protocol == "openpi" else "tiny"
+    openpi = args.protocol == "openpi"
     if not (1 <= args.clients <= 64 and 1 <= args.requests <= 1000 and 1 <= args.rounds <= 20):
         raise SystemExit("--clients must be 1..64, --requests 1..1000, --rounds 1..20")
     deadline = time.monotonic() + args.deadline_s
     plan = settings(args)
-    observations = {(c, r): observation(c, r, args.image_size) for c in range(args.clients) for r in range(args.requests)}
+    make = openpi_observation if openpi else observation
+    observations = {(c, r): make(c, r, args.image_size) for c in range(args.clients) for r in range(args.requests)}
     load_before = os.getloadavg()
     # settings alternate within each round, so a noisy minute hits all of them
-    runs = [run_setting(args, s, deadline, observations) for _ in range(args.rounds) for s in plan]
+    run = run_setting_openpi if openpi else run_setting
+    runs = [run(args, s, deadline, observations) for _ in range(args.rounds) for s in plan]
     load_after = os.getloadavg()
     failed = [e for s in runs for e in s["errors"]] + [
         f"{s['setting']}: server exit {s['server_exit']}" for s in runs if s["server_exit"] != 0
@@ -227,8 +381,9 @@ def main() -> None:
     with ThreadPoolExecutor(1) as pool:
         for method in sorted({s[1] for s in plan}):
             policy = reference_policy(args, method)
-            worst[method] = pool.submit(check, args, runs, observations, method, policy).result()
-        split = pool.submit(in_process_split, args, policy).result()
+            worst[method] = pool.submit(check_openpi if openpi else check, args, runs, observations, method,
+                                        policy).result()
+        split = None if openpi else pool.submit(in_process_split, args, policy).result()
     total = args.clients * args.requests
     print(f"{args.clients} clients x {args.requests} requests = {total} per setting and round, {args.rounds} round(s); "
           f"model {args.checkpoint or 'random:' + args.random_model}, device {args.device}, "
@@ -248,16 +403,24 @@ def main() -> None:
                         "p50_latency_vs_official": float(np.median(p50)), "p50_per_round": p50}
         print(f"{name} vs official (within-round ratios, median [min..max] over rounds): throughput "
               f"x{np.median(tput):.2f} [{min(tput):.2f}..{max(tput):.2f}], p50 latency x{np.median(p50):.2f}")
-    print(f"in process on one worker thread, no HTTP (medians of 3): 8 single predict_action calls {split['singles_ms']:.0f} ms, one batch "
-          f"of 8 {split['batch_ms']:.0f} ms (x{split['singles_ms'] / split['batch_ms']:.2f}); of which the processor "
-          f"(image pipeline + tokenizer, per frame) {split['processor_ms']:.0f} ms for 8")
-    print(f"all {total * len(runs)} answers matched their own request's direct predict_action call on the raw frames "
-          f"(largest |difference| {', '.join(f'{m} {w:.2e}' for m, w in worst.items())})")
+    if split is not None:
+        print(f"in process on one worker thread, no HTTP (medians of 3): 8 single predict_action calls {split['singles_ms']:.0f} ms, one batch "
+              f"of 8 {split['batch_ms']:.0f} ms (x{split['singles_ms'] / split['batch_ms']:.2f}); of which the "
+              f"processor (image pipeline + tokenizer, per frame) {split['processor_ms']:.0f} ms for 8")
+    if openpi:
+        print(f"openpi protocol: every answer of a forward of one equal to the local predict_action (the episode's "
+              f"seed-0 noise) bit for bit; batched answers differ by at most "
+              f"{', '.join(f'{m} {w:.2e}' for m, w in worst.items())} (float32 rounding of another batch width, "
+              "amplified by the random-weight flow)")
+    else:
+        print(f"all {total * len(runs)} answers matched their own request's direct predict_action call on the raw frames "
+              f"(largest |difference| {', '.join(f'{m} {w:.2e}' for m, w in worst.items())})")
     write_json(args.json, {
-        "benchmark": "serve_load",
+        "benchmark": "serve_load" + ("_openpi" if openpi else ""),
         "args": {k: v for k, v in vars(args).items()},
         "settings": [dict(zip(("name", "method", "max_batch", "workers"), s)) for s in plan],
         "runs": [{k: v for k, v in s.items() if not k.startswith("_")} for s in runs],
+        "protocol": args.protocol,
         "ratios_vs_official": ratios,
         "max_abs_diff_vs_direct": worst,
         "in_process_split_ms": split,
