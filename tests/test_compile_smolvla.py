@@ -47,3 +47,20 @@ def test_smolvla_traced_compiled_equals_eager(method: str) -> None:
     for i in range(2):
         assert rel_l2(compiled[i], eager[i]) <= reorder_bound(model, STEPS), method
     assert bool(torch.isfinite(compiled).all())
+
+
+def test_smolvla_warmup_compiles_every_rung_of_the_plan() -> None:
+    """What ``--compile`` adds after ``team_vla.compile`` (``eval.compiled.warm_up``): SmolVLA's
+    synthetic query, then every hook-free run of TEAM's plan at every bucket width (eager backend)."""
+    from team_vla.eval.compiled import warm_up
+
+    model = SmolVLA.random(SmolVLAConfig.tiny(), seed=3)
+    team_vla.compress(model, model.team_preset("libero_goal"))
+    team_vla.compile(model, backend="eager", buckets=(64, 128, 177))
+    report = warm_up(model)
+    assert report["buckets"] == [64, 128, 177] and report["graphs"] > 0
+    runs = {(start, end) for start, end, _, _ in model._graphs.met}
+    assert runs == {(0, 8), (8, 16)}  # TEAM's merge at layer 8 splits the prefix in two runs
+    assert {w for _, _, w, _ in model._graphs.met} == {64, 128, 177}
+    out = model.sample_actions(**make_inputs(model, 1), num_steps=STEPS)
+    assert bool(torch.isfinite(out).all())
