@@ -21,7 +21,7 @@ The maths, as openpi's patched ``modeling_gemma`` runs it (golden README):
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Callable
+from typing import Any, Callable, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -197,6 +197,40 @@ def span_mask(valid: Tensor, bias: Tensor | None, dtype: torch.dtype) -> Tensor:
     return key_mask(valid, bias, dtype, padded=True)  # type: ignore[return-value]
 
 
+def record_prefix_lengths(compressor: Compressor, lengths: Sequence[int] | Tensor, mlp: Sequence[int] | Tensor | None) -> None:
+    """A prefix layer's lengths: its tokens are its keys (a prefix never extends its key set);
+    ``mlp``: the tokens its MLP ran on when known here (None: ``before_mlp`` records them)."""
+    compressor.stats.append_layer("seq_len_per_layer", lengths)
+    compressor.stats.append_layer("kv_len_per_layer", lengths)
+    if mlp is not None:
+        compressor.stats.append_layer("mlp_len_per_layer", mlp)
+
+
+def prefix_span(
+    runner: Callable[[int, int, int, int, bool], "SpanFunction | None"], need_hidden: bool, last: int,
+    compressor: Compressor, rope: Callable[[Tensor], tuple[Tensor, Tensor]], mask: Callable[[Any, Any], Tensor],
+    valid: Callable[[Any], Tensor], kv: list["PrefixKV"],
+) -> Callable[[int, int, SequenceState], SequenceState | None]:
+    """The ``run_layers`` span step of a prefix whose every layer's K/V leave it (pi0, SmolVLA):
+    layers start..end-1 through the compiled model's graph (None: run them eagerly), each
+    layer's lengths recorded and its K/V appended to ``kv`` (the last layer computes K/V only)."""
+
+    def span(start: int, end: int, state: SequenceState) -> SequenceState | None:
+        graph = None if need_hidden else runner(start, end, state.hidden.shape[0], state.hidden.shape[1], True)
+        if graph is None:
+            return None
+        cos, sin = rope(state.position_ids)
+        bias = state.attention_bias
+        hidden, kvs = graph(state.hidden, cos, sin, mask(state.layout, bias))
+        lengths = layer_lengths(state.layout)
+        for i, (k, v) in zip(range(start, end), kvs):  # no hook inside: every layer sees the same lengths
+            record_prefix_lengths(compressor, lengths, [0] * state.layout.batch_size if i == last else lengths)
+            kv.append(PrefixKV(k, v, valid(state.layout), bias))
+        return replace(state, hidden=hidden)
+
+    return span
+
+
 class PrefixGemma(nn.Module):
     """PaliGemma's ``language_model``: embeddings, layers, final norm (names as in openpi)."""
 
@@ -239,10 +273,8 @@ class PrefixGemma(nn.Module):
         def step(i: int, state: SequenceState, want: bool) -> tuple[SequenceState, Tensor | None, bool]:
             layer = self.layers[i]
             lengths = layer_lengths(state.layout)
-            compressor.stats.append_layer("seq_len_per_layer", lengths)
-            compressor.stats.append_layer("kv_len_per_layer", lengths)  # the prefix never extends its key set
-            if i in compressor.skip_layers or (i == last and not (need_hidden or want)):
-                compressor.stats.append_layer("mlp_len_per_layer", [0] * state.layout.batch_size)  # no MLP runs
+            no_mlp = i in compressor.skip_layers or (i == last and not (need_hidden or want))
+            record_prefix_lengths(compressor, lengths, [0] * state.layout.batch_size if no_mlp else None)
             cos, sin = rope(state.position_ids)
             bias = state.attention_bias
             x = state.hidden
@@ -265,27 +297,8 @@ class PrefixGemma(nn.Module):
 
         runner = self.span_runner
         span_masks = WhenReplaced(lambda layout, bias: span_mask(layout.valid, bias, dtype))
-
-        def span(start: int, end: int, state: SequenceState) -> SequenceState | None:
-            """Layers start..end-1 through the compiled model's graph, or None (eager)."""
-            assert runner is not None
-            graph = None if need_hidden else runner(start, end, state.hidden.shape[0], state.hidden.shape[1], True)
-            if graph is None:
-                return None
-            cos, sin = rope(state.position_ids)
-            bias = state.attention_bias
-            hidden, kvs = graph(state.hidden, cos, sin, span_masks(state.layout, bias))
-            lengths = layer_lengths(state.layout)
-            for i, (k, v) in zip(range(start, end), kvs):  # no hook inside: every layer sees the same lengths
-                compressor.stats.append_layer("seq_len_per_layer", lengths)
-                compressor.stats.append_layer("kv_len_per_layer", lengths)
-                compressor.stats.append_layer("mlp_len_per_layer", [0] * state.layout.batch_size if i == last else lengths)
-                kv.append(PrefixKV(k, v, valid(state.layout), bias))
-            return replace(state, hidden=hidden)
-
-        state = run_layers(
-            state, compressor, len(self.layers), step, layer_stats, "prefix", span if runner is not None else None
-        )
+        span = None if runner is None else prefix_span(runner, need_hidden, last, compressor, rope, span_masks, valid, kv)
+        state = run_layers(state, compressor, len(self.layers), step, layer_stats, "prefix", span)
         if need_hidden:
             state = replace(state, hidden=self.norm(state.hidden)[0])
         return state, kv

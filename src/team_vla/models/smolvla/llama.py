@@ -32,7 +32,7 @@ from torch.nn import functional as F
 from team_vla.compress.base import CompressionStats, Compressor, SequenceState
 from team_vla.compress.layout import Role, TokenLayout
 from team_vla.compress.loop import WhenReplaced, before_mlp, layer_lengths, run_layers
-from team_vla.models.pi0.gemma import PrefixKV, apply_rope, attend
+from team_vla.models.pi0.gemma import PrefixKV, apply_rope, attend, prefix_span, record_prefix_lengths
 from team_vla.models.prismatic.backbone import RMSNorm as LlamaRMSNorm  # w * x / rms(x), float32 inside
 from team_vla.models.smolvla.config import DecoderConfig
 
@@ -167,10 +167,8 @@ class PrefixLlama(nn.Module):
         def step(i: int, state: SequenceState, want: bool) -> tuple[SequenceState, Tensor | None, bool]:
             layer = self.layers[i]
             lengths = layer_lengths(state.layout)
-            compressor.stats.append_layer("seq_len_per_layer", lengths)
-            compressor.stats.append_layer("kv_len_per_layer", lengths)
-            if i in compressor.skip_layers or (i == last and not (need_hidden or want)):
-                compressor.stats.append_layer("mlp_len_per_layer", [0] * state.layout.batch_size)
+            no_mlp = i in compressor.skip_layers or (i == last and not (need_hidden or want))
+            record_prefix_lengths(compressor, lengths, [0] * state.layout.batch_size if no_mlp else None)
             cos, sin = rope(state.position_ids)
             bias = state.attention_bias
             x = state.hidden
@@ -190,26 +188,8 @@ class PrefixLlama(nn.Module):
             return replace(state, hidden=x), probs, False
 
         runner = self.span_runner
-
-        def span(start: int, end: int, state: SequenceState) -> SequenceState | None:
-            """Layers start..end-1 through the compiled model's graph, or None (eager)."""
-            assert runner is not None
-            graph = None if need_hidden else runner(start, end, state.hidden.shape[0], state.hidden.shape[1], True)
-            if graph is None:
-                return None
-            cos, sin = rope(state.position_ids)
-            bias = state.attention_bias
-            hidden, kvs = graph(state.hidden, cos, sin, masks(state.layout, bias))
-            lengths = layer_lengths(state.layout)
-            for i, (k, v) in zip(range(start, end), kvs):  # no hook inside: every layer sees the same lengths
-                compressor.stats.append_layer("seq_len_per_layer", lengths)
-                compressor.stats.append_layer("kv_len_per_layer", lengths)
-                compressor.stats.append_layer("mlp_len_per_layer", [0] * state.layout.batch_size if i == last else lengths)
-                kv.append(PrefixKV(k, v, valid(state.layout), bias))
-            return replace(state, hidden=hidden)
-
-        state = run_layers(state, compressor, len(self.layers), step, layer_stats, "prefix",
-                           span if runner is not None else None)
+        span = None if runner is None else prefix_span(runner, need_hidden, last, compressor, rope, masks, valid, kv)
+        state = run_layers(state, compressor, len(self.layers), step, layer_stats, "prefix", span)
         if need_hidden:
             state = replace(state, hidden=self.norm(state.hidden))
         return state, kv
