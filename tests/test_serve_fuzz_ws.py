@@ -218,3 +218,68 @@ def test_an_idle_connection_is_closed_and_the_head_deadline_spares_websockets(
         c.recv(timeout=10)
     assert info.value.rcvd is not None and info.value.rcvd.code == 1000 and info.value.rcvd.reason == "idle"
     assert 1.0 < time.monotonic() - t0 < 5.0
+
+
+class BlockingEngine:
+    """An engine whose forward waits for ``release``: the queue and deadline bounds are hit
+    on purpose (the batcher and its limits are the JSON server's)."""
+
+    def __init__(self) -> None:
+        import threading
+
+        from team_vla.compress.base import Compressor
+
+        self.release = threading.Event()
+        self.sessions = Sessions(Compressor())
+        self.started = threading.Event()
+
+    def resolve_key(self, key: Any) -> str:
+        return "k"
+
+    def run(self, items: Any, compressors: Any) -> list:
+        from team_vla.serve.engine import Answer
+
+        self.started.set()
+        self.release.wait(30)
+        return [Answer(np.zeros((10, 7)), len(items), 1.0) for _ in items]
+
+
+def test_a_full_queue_and_a_passed_deadline_are_text_frames_and_the_connections_go_on() -> None:
+    engine = BlockingEngine()
+    batcher = Batcher(engine, max_batch=1, max_wait_s=0.0, max_queue=1, timeout_s=0.3)  # type: ignore[arg-type]
+    app = create_openpi_app(batcher, {"protocol": "openpi"}, Pi0Preparer(224, MAX_FRAME), idle_timeout_s=60)
+    with serving(app, {"ws": "websockets-sansio", "ws_ping_interval": None}) as (hostport, errors):
+        first, second, third = (_connect(hostport) for _ in range(3))
+        first.send(GOOD_FRAME)  # in the forward, which waits
+        assert engine.started.wait(30)
+        second.send(GOOD_FRAME)  # queued: the queue is full
+        time.sleep(0.5)  # past its 0.3 s deadline while it waits
+        third.send(GOOD_FRAME)
+        reply = third.recv(timeout=30)
+        assert isinstance(reply, str) and reply.startswith("queue: ") and "--max-queue" in reply, reply
+        engine.release.set()
+        assert isinstance(first.recv(timeout=30), bytes)
+        reply = second.recv(timeout=30)
+        assert isinstance(reply, str) and reply.startswith("deadline: "), reply
+        for conn in (first, second, third):  # each connection goes on
+            _good(conn)
+            conn.close()
+        assert not errors.records, [r.getMessage() for r in errors.records]
+    assert batcher.refused == 1 and batcher.dropped == 1
+
+
+def test_a_client_that_hangs_up_before_its_answer_is_no_server_error() -> None:
+    engine = BlockingEngine()
+    batcher = Batcher(engine, max_batch=1, max_wait_s=0.0)  # type: ignore[arg-type]
+    app = create_openpi_app(batcher, {"protocol": "openpi"}, Pi0Preparer(224, MAX_FRAME), idle_timeout_s=60)
+    with serving(app, {"ws": "websockets-sansio", "ws_ping_interval": None}) as (hostport, errors):
+        gone = _connect(hostport)
+        gone.send(GOOD_FRAME)
+        assert engine.started.wait(30)
+        gone.close()  # while its observation is in the forward
+        engine.release.set()
+        time.sleep(0.5)  # the server tries to answer a closed connection
+        other = _connect(hostport)
+        _good(other)
+        other.close()
+        assert not errors.records, [r.getMessage() for r in errors.records]
