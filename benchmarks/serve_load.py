@@ -23,9 +23,11 @@ p99 over C x R requests per setting is close to the maximum when C x R is small.
 
 ``--protocol openpi`` (pi0 / pi0.5, default model ``pi05-tiny``): the same settings over the
 openpi websocket protocol, each client one connection (one episode), its frames prepared as
-openpi's LIBERO client does (rotated 180, ``resize_with_pad`` 224). The one-at-a-time
-baseline is what openpi's own server does (its handler runs ``policy.infer`` on the event
-loop: one observation at a time, whatever the connections). Answers of a forward of one
+openpi's LIBERO client does (rotated 180, ``resize_with_pad`` 224). The baseline is
+openpi's own ``WebsocketPolicyServer`` (``openpi-server``, when installed) around the plain
+pi0 policy: one observation at a time whatever the connections (its handler runs
+``policy.infer`` on the event loop); ``official`` beside it is our server doing the same
+(``--method none --max-batch 1``). Answers of a forward of one
 are checked bit for bit against a local ``predict_action`` with the episode's seed-0 noise
 stream; those of larger batches are reported (their float32 rounding differs, and a
 random-weight flow amplifies it).
@@ -66,9 +68,12 @@ def observation(client: int, step: int, size: int) -> dict[str, Any]:
 
 
 def settings(args: argparse.Namespace) -> list[tuple[str, str, int, int]]:
-    """(name, method, max batch, workers) of each setting, the official-style baseline first."""
+    """(name, method, max batch, workers) of each setting, the official-style baseline first
+    (with ``--protocol openpi``: openpi's own server first, if ``openpi-server`` is installed)."""
     batches = [int(b) for b in args.max_batch.split(",")]
     out = [("official", "none", 1, 1)]
+    if args.protocol == "openpi" and _has_openpi_server():
+        out.insert(0, ("openpi-server", "none", 1, 1))
     out += [(f"{args.method}-b{b}", args.method, b, args.workers if b > 1 else 1) for b in batches]
     return out
 
@@ -157,6 +162,68 @@ def openpi_observation(client: int, step: int, size: int) -> dict[str, Any]:
             "observation/state": rng.normal(size=8), "prompt": f"robot {client}: pick up the object number {step}"}
 
 
+#: openpi's own WebsocketPolicyServer (openpi-server, a test dependency) around our plain pi0
+#: policy: argv = port, random model or checkpoint, suite, device
+OPENPI_SERVER = """
+import sys
+from openpi_client import base_policy
+from openpi_server import WebsocketPolicyServer
+from team_vla.families import PolicySpec, build_policy
+
+port, source, suite, device = sys.argv[1:5]
+spec = PolicySpec(suite=suite, method="none", device=device,
+                  **({"checkpoint": source} if "/" in source else {"random_model": source}))
+policy = build_policy(spec)
+
+class Plain(base_policy.BasePolicy):
+    def infer(self, obs):
+        frames = [obs["observation/image"], obs["observation/wrist_image"]]
+        return {"actions": policy.model.predict_action(frames, obs["prompt"], obs["observation/state"], rotate=False)}
+
+WebsocketPolicyServer(Plain(), host="127.0.0.1", port=int(port), metadata={"model": policy.info.model_id}).serve_forever()
+"""
+
+
+def _has_openpi_server() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("openpi_server") is not None
+
+
+class OpenpiServerProcess:
+    """openpi's own server in a child process, with ``ServerProcess``'s ``url`` / ``terminate``."""
+
+    def __init__(self, source: str, suite: str, device: str) -> None:
+        import socket
+        import subprocess
+        import urllib.request
+
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        self.proc = subprocess.Popen([sys.executable, "-c", OPENPI_SERVER, str(port), source, suite, device],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self.url = f"ws://127.0.0.1:{port}"
+        deadline = time.monotonic() + 180
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=5):
+                    return
+            except OSError:
+                if time.monotonic() > deadline or self.proc.poll() is not None:
+                    self.proc.kill()
+                    raise RuntimeError(f"openpi's server did not start: {self.proc.stderr.read()[-2000:]}")
+                time.sleep(0.3)
+
+    def terminate(self) -> int:
+        """SIGTERM (openpi's server has no graceful stop: killed by the signal is its normal end)."""
+        import signal
+
+        self.proc.terminate()
+        code = self.proc.wait(60)
+        return 0 if code == -signal.SIGTERM else code
+
+
 class OpenpiConnection:
     """One websocket connection speaking the openpi protocol (our codec, the websockets library)."""
 
@@ -191,11 +258,14 @@ def run_setting_openpi(args: argparse.Namespace, setting: tuple[str, str, int, i
     name, method, max_batch, workers = setting
     model = ["--checkpoint", args.checkpoint] if args.checkpoint else ["--random-model", args.random_model]
     extra = ["--dtype", args.dtype] if args.dtype else []
-    server = ServerProcess(
-        *model, "--method", method, "--suite", args.suite, "--device", args.device, *extra,
-        "--max-batch", str(max_batch), "--max-wait-ms", str(args.max_wait_ms), "--workers", str(workers),
-        "--max-queue", str(max(64, args.clients * 2)),
-    )
+    if name == "openpi-server":
+        server: Any = OpenpiServerProcess(args.checkpoint or args.random_model, args.suite, args.device)
+    else:
+        server = ServerProcess(
+            *model, "--method", method, "--suite", args.suite, "--device", args.device, *extra,
+            "--max-batch", str(max_batch), "--max-wait-ms", str(args.max_wait_ms), "--workers", str(workers),
+            "--max-queue", str(max(64, args.clients * 2)),
+        )
     answers: dict[tuple[int, int], np.ndarray] = {}
     batch_of: dict[tuple[int, int], int] = {}
     latencies: list[float] = []
@@ -229,7 +299,7 @@ def run_setting_openpi(args: argparse.Namespace, setting: tuple[str, str, int, i
                     with lock:
                         answers[(c, r)] = chunk
                         latencies.append(ms)
-                        batch_of[(c, r)] = int(conn.last_stats.get("batch_size", 0))
+                        batch_of[(c, r)] = int(conn.last_stats.get("batch_size", 1))  # openpi's: one at a time
             finally:
                 conn.close()
 
@@ -275,6 +345,8 @@ def check_openpi(args: argparse.Namespace, runs: list[dict[str, Any]],
                 got = s["_answers"].get((c, r))
                 if got is None:
                     raise SystemExit(f"{s['setting']}: no answer for client {c} request {r}")
+                if s["setting"] == "openpi-server":  # its noise comes from its process's RNG: not compared
+                    continue
                 if s["_batch_of"][(c, r)] == 1 and not np.array_equal(got, local):
                     raise SystemExit(f"{s['setting']} client {c} request {r}: a forward of one differs from the "
                                      f"local call by {np.abs(got - local).max():.3g}")
@@ -401,7 +473,7 @@ def main() -> None:
         p50 = [y["latency_ms"]["p50"] / x["latency_ms"]["p50"] for x, y in per_round]
         ratios[name] = {"throughput_vs_official": float(np.median(tput)), "throughput_per_round": tput,
                         "p50_latency_vs_official": float(np.median(p50)), "p50_per_round": p50}
-        print(f"{name} vs official (within-round ratios, median [min..max] over rounds): throughput "
+        print(f"{name} vs {plan[0][0]} (within-round ratios, median [min..max] over rounds): throughput "
               f"x{np.median(tput):.2f} [{min(tput):.2f}..{max(tput):.2f}], p50 latency x{np.median(p50):.2f}")
     if split is not None:
         print(f"in process on one worker thread, no HTTP (medians of 3): 8 single predict_action calls {split['singles_ms']:.0f} ms, one batch "
@@ -422,6 +494,7 @@ def main() -> None:
         "runs": [{k: v for k, v in s.items() if not k.startswith("_")} for s in runs],
         "protocol": args.protocol,
         "ratios_vs_official": ratios,
+        "baseline": plan[0][0],
         "max_abs_diff_vs_direct": worst,
         "in_process_split_ms": split,
         "load_average_1min": {"before": load_before[0], "after": load_after[0]},
