@@ -241,7 +241,9 @@ class Sessions:
 
     @property
     def nbytes(self) -> int:
-        return sum(e.nbytes for e in self._table.values())
+        # a snapshot first (one C call, atomic under the GIL): /health reads this on the event
+        # loop while the batcher's thread may drop expired episodes
+        return sum(e.nbytes for e in list(self._table.values()))
 
     def summary(self) -> dict[str, Any]:
         return {"episodes": len(self._table), "state_bytes": self.nbytes, "episodes_evicted": self.evicted,
