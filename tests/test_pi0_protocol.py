@@ -49,7 +49,7 @@ def test_predict_action_pipeline(pi05: bool, monkeypatch: pytest.MonkeyPatch) ->
     normalized = torch.from_numpy(rng.normal(size=(1, h, 32)).astype(np.float32))
     seen = {}
 
-    def fake_sample(images, image_masks, tokens, token_masks, state, instruction_mask=None, generator=None):
+    def fake_sample(images, image_masks, tokens, token_masks, state, instruction_mask=None, generator=None, noise=None):
         seen.update(images=images, masks=image_masks, tokens=tokens, token_masks=token_masks, state=state, instr=instruction_mask)
         return normalized
 
