@@ -13,7 +13,7 @@ import pytest
 
 from team_vla import cli
 from team_vla.families import PolicySpec
-from team_vla.families.build import towers_tag
+from team_vla.compress.towers import towers_of, towers_tag
 from team_vla.viz.figures import group_labels
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -25,6 +25,8 @@ def test_policy_spec_checks_and_tags_the_towers() -> None:
     assert spec.towers == ("tome", {"r": (10, -1)})
     assert towers_tag(spec.towers) == '[towers=tome:{"r": [10, -1]}]'  # another tower method, another run key
     assert towers_tag(None) == ""
+    assert towers_of("random:tiny:seed=0" + towers_tag(spec.towers) + "[x]") == ("tome", {"r": (10, -1)})
+    assert towers_of("random:tiny:seed=0") is None
     with pytest.raises(ValueError, match="unknown tower method 'tme'"):
         PolicySpec(random_model="tiny", towers=("tme", {}))
     with pytest.raises(ValueError, match="r must be an integer >= 0"):
@@ -79,3 +81,19 @@ def test_viz_draws_the_merged_groups_of_a_libero_scene(tmp_path) -> None:
         for view in towers["groups"][name]:
             assert len(view) == 256 and len(set(view)) == 256 - 2 * 16  # two blocks of r = 16 run in the tiny towers
     assert summary["files"]["towers"]["size"][0] > 0 and (out / "towers.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow  # builds the 7B on the meta device (seconds; 20 s on the loaded machine)
+def test_report_prices_a_runs_towers_at_the_real_shape() -> None:
+    """``team-vla report``'s towers line: the lengths and FLOPs of the model id's tower method at
+    the 7B shape (DINOv2-L: 23 blocks run, 5 prefix tokens; SigLIP-So400m: 26, none)."""
+    from team_vla.eval.report import _towers_text
+    from team_vla.flops.projection import tower_summary
+
+    model_id = 'random:tiny:seed=0[towers=tome:{"r": 16}]'
+    summary = tower_summary(model_id)
+    dino, siglip = summary["lengths"]["featurizer"], summary["lengths"]["fused_featurizer"]
+    assert len(dino["attn"]) == 23 and len(siglip["attn"]) == 26
+    assert dino["attn"][:2] == [261, 245] and siglip["attn"][:2] == [256, 240]  # 16 merged per block
+    assert summary["vision_flops_merged"] < summary["vision_flops_stock"]
+    assert "towers: tome" in _towers_text(model_id) and _towers_text("random:tiny:seed=0") is None

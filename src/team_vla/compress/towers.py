@@ -44,6 +44,8 @@ __all__ = [
     "compress_towers",
     "TowerSpec",
     "KEEP",
+    "towers_tag",
+    "towers_of",
 ]
 
 Branch = Literal["attn", "mlp"]
@@ -283,6 +285,30 @@ def make_tower_method(spec: TowerSpec) -> TowerMethod | None:
             return entry.build(spec)
     raise ValueError("towers must be None, a tower method name, (name, {options}), a tower options object "
                      f"or a TowerMethod; got {spec!r}")
+
+
+def towers_tag(towers: Any) -> str:
+    """A model id's tag for a tower spec ``(name, {options})`` (other towers, other run):
+    ``[towers=tome:{"r": 16}]``; "" for None. :func:`towers_of` reads it back."""
+    if towers is None:
+        return ""
+    import json
+
+    name, options = towers
+    return f"[towers={name}:{json.dumps(dict(options), sort_keys=True, default=list)}]"
+
+
+def towers_of(model_id: str) -> tuple[str, dict[str, Any]] | None:
+    """The tower spec a model id's ``[towers=...]`` tag names (lists as they were stored:
+    ToMe's ``(r, inflection)`` comes back as a 2-tuple); None without one."""
+    import json
+
+    start = model_id.find("[towers=")
+    if start < 0:
+        return None
+    name, _, rest = model_id[start + len("[towers="):].partition(":")
+    options, _ = json.JSONDecoder().raw_decode(rest)
+    return name, {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()}
 
 
 def compress_towers(model: Any, spec: TowerSpec) -> Any:

@@ -227,6 +227,32 @@ def _flops_text(run: dict[str, Any]) -> str:
     return "- (not an OpenVLA-OFT run, no kept tokens, or a method whose schedule two counts do not fix)"
 
 
+def _runs(values: Sequence[int]) -> str:
+    """[261, 241, 241] -> '261x1 241x2'."""
+    out: list[list[int]] = []
+    for v in values:
+        if out and out[-1][0] == v:
+            out[-1][1] += 1
+        else:
+            out.append([v, 1])
+    return " ".join(f"{v}x{n}" for v, n in out)
+
+
+def _towers_text(model_id: str) -> str | None:
+    """The run's tower method (docs/towers.md) at the real shape: tokens per block, FLOPs."""
+    from team_vla.flops.projection import tower_summary
+
+    summary = tower_summary(model_id)
+    if summary is None:
+        return None
+    per_tower = "; ".join(f"{name} attention {_runs(v['attn'])}, MLP {_runs(v['mlp'])}"
+                          for name, v in summary["lengths"].items())
+    return (f"towers: {summary['method']} {json.dumps(summary['options'])}: tokens per block of one image at the real "
+            f"shape: {per_tower}; the towers cost {summary['vision_flops_merged'] / 1e9:.0f} of their stock "
+            f"{summary['vision_flops_stock'] / 1e9:.0f} GFLOPs a query (2 views; the FLOPs % above prices the "
+            "stock towers)")
+
+
 def format_report(summary: dict[str, Any], name_width: int = 48) -> str:
     """Human-readable tables: one per run, then a one-line-per-run comparison."""
     from team_vla.flops.projection import pi0_family_of
@@ -254,6 +280,9 @@ def format_report(summary: dict[str, Any], name_width: int = 48) -> str:
         lines.extend(_table(rows, right))
         shape = "pi0" if pi0_family_of(run["model_id"]) else "7B"
         lines.append(f"FLOPs at the real {shape} shape for these kept tokens: {_flops_text(run)}")
+        towers = _towers_text(run["model_id"])
+        if towers:
+            lines.append(towers)
         if run["unfinished_episodes"]:
             lines.append(f"({run['unfinished_episodes']} episode(s) started but not finished: rerun to complete)")
         for err in run["errors"]:

@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 from team_vla.eval.compiled import compile_and_warm_up, compile_tag
 from team_vla.eval.policy import PolicyInfo, checkpoint_fingerprint, fit_explicitly, method_options
+from team_vla.compress.towers import towers_tag
 from team_vla.families.spec import PolicySpec
 
 log = logging.getLogger(__name__)
@@ -94,16 +95,6 @@ def statistics_key(spec: PolicySpec, model: Any) -> tuple[str | None, str]:
     if hasattr(model, "resolve_unnorm_key"):
         model.resolve_unnorm_key(key)  # ValueError naming the available keys
     return key, ("" if key == default else f"[unnorm={key}]")
-
-
-def towers_tag(towers: Any) -> str:
-    """The model id's tag for a tower method (other towers, other run): ``[towers=tome:{"r": 16}]``."""
-    if towers is None:
-        return ""
-    import json
-
-    name, options = towers
-    return f"[towers={name}:{json.dumps(dict(options), sort_keys=True, default=list)}]"
 
 
 def build_policy(spec: PolicySpec, progress: Callable[[str], None] | None = None) -> Any:

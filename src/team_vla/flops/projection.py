@@ -279,3 +279,41 @@ def run_flops_percent(method: str, config: dict[str, Any], model_id: str, kept_s
         assert layer_lengths is not None
         return measured_flops_percent_7b(method, config, kept_stage1, layer_lengths, instructions)
     return flops_percent_7b(method, config, kept_stage1, kept_stage2, depth, instructions)
+
+
+def tower_summary(model_id: str) -> dict[str, Any] | None:
+    """What a stored run's tower method (its model id's ``[towers=...]`` tag, docs/towers.md)
+    does at the real shape (7B OpenVLA-OFT, or pi0 / pi0.5): per tower, the tokens each
+    block's attention and MLP run on for one image, and the towers' FLOPs of one query
+    stock and merged (2 views). None for a run without a tower method."""
+    from team_vla.compress.towers import make_tower_method, towers_of
+
+    spec = towers_of(model_id)
+    if spec is None:
+        return None
+    family = pi0_family_of(model_id)
+    model = pi0_full_model(family) if family is not None else seven_b_model()
+    host = model.tower_module()
+    if family is not None:
+        from team_vla.flops.stages import siglip_tower_flops
+
+        def vision() -> float:
+            return 2 * siglip_tower_flops(model.config.vision, host.tower_method)
+    else:
+        from team_vla.flops.oft import oft_analytic_flops
+
+        def vision() -> float:
+            return oft_analytic_flops(model, [1] * model.config.text.num_hidden_layers).vision
+    previous = host.tower_method
+    try:
+        host.tower_method = None
+        stock = vision()
+        host.tower_method = make_tower_method(spec)
+        merged = vision()
+        lengths = host.tower_lengths()
+    finally:
+        host.tower_method = previous
+    return {"method": spec[0], "options": {k: list(v) if isinstance(v, tuple) else v for k, v in spec[1].items()},
+            "lengths": {name: {"attn": [a for a, _ in blocks], "mlp": [m for _, m in blocks]}
+                        for name, blocks in lengths.items()},
+            "vision_flops_stock": stock, "vision_flops_merged": merged}
