@@ -3,6 +3,8 @@ and refuses clearly, and the table carries the towers' lengths and the ideal rat
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from team_vla.bench.harness import WithTowers, keep_configs, select_specs, tower_label
@@ -52,3 +54,33 @@ def test_tiny_bench_with_towers_reports_tower_lengths_and_ideal_ratios() -> None
     assert with_towers["flops_percent_7b"] < rows["paper_budget_196_M80"]["flops_percent_7b"]
     assert with_towers["ideal_speedup_7b"] == pytest.approx(100 / with_towers["flops_percent_7b"])
     assert "tower tokens per block" in markdown(result, "cmd")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script, extra", [
+    ("towers_speedup.py", ["--towers", "tome:r=10,-1", "--towers", "tomesd"]),
+    ("pi0_speedup.py", ["--towers", "tome:r=8,-1"]),
+])
+def test_tower_benchmark_scripts_run_tiny(tmp_path, script: str, extra: list[str]) -> None:
+    """The benchmark scripts with a tower method, on the tiny configs: they run and write their JSON."""
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "out.json"
+    proc = subprocess.run([sys.executable, str(root / "benchmarks" / script), "--config", "tiny", "--repeats", "1",
+                           *extra, "--json", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    result = json.loads(out.read_text())
+    if script == "towers_speedup.py":
+        rows = result["results"]["oft"]
+        assert set(rows) == {"stock", "tome:r=10,-1", "tomesd"}
+        assert rows["tome:r=10,-1"]["ideal_speedup"] > 1 and rows["stock"]["ideal_speedup"] == 1
+        assert rows["tome:r=10,-1"]["lengths"]["featurizer"]["attn"][0] == 261
+    else:
+        rows = result["results"]
+        assert "team_paper_budget_196_M80+towers" in rows and rows["team_paper_budget_196_M80"]["towers"] is None
+        towered = rows["team_paper_budget_196_M80+towers"]
+        assert towered["towers"]["siglip_tokens_per_layer"][0][0] == 256
+        assert towered["flops"]["siglip"] < rows["team_paper_budget_196_M80"]["flops"]["siglip"]
