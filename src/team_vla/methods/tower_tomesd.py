@@ -16,9 +16,10 @@ Defaults as ``apply_patch`` (``patch.py`` L181-189): ``ratio=0.5``, ``sx=sy=2``,
 
 Deviations: tomesd draws its random cells from a generator kept across calls and turns
 randomness off for an odd batch (L28-30, for Stable Diffusion's prompted/unprompted pairs);
-here the generator is seeded with ``seed`` at the start of every tower call and the same
-cells serve every sample, so a query's result never depends on earlier queries or on its
-batch (determinism; batch = singles). Prefix tokens (CLS, registers) take no part (tomesd
+here the cells come from a generator seeded with ``seed`` (the same draws at every call,
+so drawn once per tower shape, at attach time: no generator inside a compiled graph) and
+serve every sample, so a query's result never depends on earlier queries or on its batch
+(determinism; batch = singles). Prefix tokens (CLS, registers) take no part (tomesd
 has none). ``max_downsample`` has no meaning in a single-scale ViT. Sums in float32.
 """
 
@@ -70,6 +71,21 @@ class TowerToMeSD(TowerMethod):
         if not isinstance(options, TowerToMeSDOptions):
             raise ValueError(f"options must be TowerToMeSDOptions, got {type(options).__name__}")
         self.options = options
+        self._cells: dict[tuple[int, int, int], list[Tensor]] = {}
+
+    def check_tower(self, num_blocks: int, num_tokens: int, prefix: int, grid: tuple[int, int]) -> None:
+        self.cells(num_blocks, grid)  # drawn here, at attach time: no generator inside a compiled graph
+
+    def cells(self, num_blocks: int, grid: tuple[int, int]) -> list[Tensor]:
+        """Per block, the (h // sy, w // sx) destination cell choices: the same every call (the
+        generator starts from ``seed`` each call), so drawn once per tower shape and kept."""
+        key = (num_blocks, *grid)
+        if key not in self._cells:
+            o = self.options
+            g = torch.Generator().manual_seed(o.seed)
+            shape = (grid[0] // o.sy, grid[1] // o.sx)
+            self._cells[key] = [torch.randint(o.sx * o.sy, shape, generator=g) for _ in range(num_blocks)]
+        return self._cells[key]
 
     def _r(self, grid: tuple[int, int]) -> int:
         o = self.options
@@ -92,7 +108,8 @@ class TowerToMeSD(TowerMethod):
         return num_blocks * 2.0 * (grid[0] * grid[1] - dst) * dst * width
 
     def begin(self, state: TowerState) -> TowerState:
-        state.carry["generator"] = torch.Generator().manual_seed(self.options.seed)
+        if self.options.use_rand:
+            state.carry["cells"] = self.cells(state.num_blocks, state.grid)
         return state
 
     def acts_at(self, i: int, state: TowerState) -> bool:
@@ -100,11 +117,7 @@ class TowerToMeSD(TowerMethod):
 
     def before_block(self, i: int, state: TowerState) -> TowerState:
         o = self.options
-        h, w = state.grid
-        choice = (
-            torch.randint(o.sx * o.sy, (h // o.sy, w // o.sx), generator=state.carry["generator"])
-            if o.use_rand else None
-        )
+        choice = state.carry["cells"][i] if o.use_rand else None
         matching = grid_dst_matching(state.hidden, state.grid, (o.sy, o.sx), self._r(state.grid), choice, state.prefix)
         state.scratch["matching"] = matching
         state.scratch["slots"] = slot_map(matching, state.hidden.shape[1])
