@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from team_vla.families import PolicySpec
 from team_vla.bench.ablate import STUDIES, run_ablation, study_rows, write_outputs
 from team_vla.config import TeamConfig
 from team_vla.eval.libero_env import TaskInfo
@@ -71,7 +72,7 @@ def _ablate(study: str, db: Path, task: TaskInfo, created: list[Any], layers: in
 
     plan = EvalPlan(suite="libero_10", tasks=(0,), trials=1, max_steps=8)
     with ResultStore(db) as store:
-        return run_ablation(study, plan, store, random_model="tiny", layers=layers, version="test", env_factory=factory,
+        return run_ablation(study, plan, store, PolicySpec(random_model="tiny", layers=layers), version="test", env_factory=factory,
                             tasks=[task], simulator=SIM)
 
 
@@ -199,7 +200,7 @@ def test_ablate_bad_input_is_one_line_naming_the_flag(extra: list[str], message:
 def test_layer_rows_that_collapse_on_a_shallow_model_are_refused(tmp_path: Path, task: TaskInfo) -> None:
     plan = EvalPlan(suite="libero_10", tasks=(0,), trials=1, max_steps=8)
     with ResultStore(tmp_path / "x.sqlite") as store, pytest.raises(ValueError, match="same configuration on a 2-layer"):
-        run_ablation("layer", plan, store, random_model="tiny", layers=2, env_factory=lambda _: OneQueryEnv(),
+        run_ablation("layer", plan, store, PolicySpec(random_model="tiny", layers=2), env_factory=lambda _: OneQueryEnv(),
                      tasks=[task], simulator=SIM)
 
 

@@ -95,7 +95,7 @@ def test_a_bright_patch_lights_its_cell_in_both_views(tmp_path, one_thread):
     assert len(points) == 1 and points[0].layer == 0
     for v, (r, c) in enumerate(cells):
         assert np.flatnonzero(points[0].kept[v]).tolist() == [r * G + c]
-    frames = displayed_frames(scene, model.processor)
+    frames = displayed_frames(scene, model)
     rendered = method_figure(frames, visual_in, points, ["brightest patch", "test"], ["agent", "wrist"], tmp_path / "b.png")
     png = np.asarray(Image.open(rendered.path).convert("RGB"))
     for v, (r, c) in enumerate(cells):
@@ -170,7 +170,7 @@ def test_viz_needs_the_wrist_view_for_a_two_view_model(tmp_path, capsys, one_thr
         (["--suite", "libero_spatial", "--random-model", "tiny"], "--suite needs --task"),
         (["--suite", "libero_spatial", "--task", "10", "--random-model", "tiny"], "--task 10: expected 0..9"),
         (["--suite", "libero_100", "--task", "0", "--random-model", "tiny"], "unknown suite"),
-        (["--frame", "{png}", "--instruction", "x", "--random-model", "big"], "--random-model 'big': expected tiny"),
+        (["--frame", "{png}", "--instruction", "x", "--random-model", "big"], "--random-model 'big': expected one of tiny, openvla-tiny"),
         (["--frame", "missing.png", "--instruction", "x", "--random-model", "tiny"], "file not found"),
         (["--frame", "{png}", "--instruction", "x", "--random-model", "tiny", "--method", "nope"], "--method 'nope'"),
         (["--frame", "{png}", "--instruction", "x", "--random-model", "tiny", "--method", "fastv",

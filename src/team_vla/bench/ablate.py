@@ -61,6 +61,16 @@ class Row:
     config: TeamConfig | None
     paper: PaperValue = field(default_factory=PaperValue)
     preset: str | None = None  # the preset the config came from (a label)
+    #: the row as the preset ``base`` plus these options: what another family's preset hook
+    #: transfers to its layout (None: a configuration of OpenVLA-OFT's own layout only)
+    overrides: dict[str, Any] | None = None
+    base: str | None = None
+
+    def config_for(self, family: Any, model: Any) -> TeamConfig | None:
+        """The row's TEAM options on ``family``'s model (its preset hook; OpenVLA-OFT: ``config``)."""
+        if self.config is None or self.base is None:
+            return self.config
+        return family.team_preset(model, self.base, dict(self.overrides or {}))
 
     @property
     def method(self) -> str:
@@ -69,6 +79,26 @@ class Row:
 
 def _full(paper: PaperValue | None = None) -> Row:
     return Row("full", "OpenVLA-OFT (no compression)", None, paper or PaperValue())
+
+
+def check_study(study: str, family: Any) -> None:
+    """A ValueError when ``study`` does not apply to ``family`` (its entry's ``studies``), saying why."""
+    if family.studies is not None and study not in family.studies:
+        raise ValueError(f"--study {study} does not apply to {family.title}: its rows are configurations of "
+                         f"OpenVLA-OFT's own layout (two views, 32 layers) with no preset to transfer; "
+                         f"{family.title} runs {', '.join(family.studies)}")
+
+
+def select_rows(rows: list[Row], only: Sequence[str] | None) -> list[Row]:
+    """The rows whose keys ``only`` names, in the study's order (None: all); a ValueError names the keys."""
+    if only is None:
+        return rows
+    keys = [r.key for r in rows]
+    unknown = [k for k in only if k not in keys]
+    if unknown or not only:
+        raise ValueError(f"--rows: {'unknown row ' + repr(unknown[0]) if unknown else 'no row'}; the study's rows are "
+                         f"{', '.join(keys)}")
+    return [r for r in rows if r.key in only]
 
 
 def study_rows(study: str, suite: str) -> list[Row]:
@@ -100,9 +130,10 @@ def study_rows(study: str, suite: str) -> list[Row]:
         for mode_index, mode in enumerate(("merge", "prune")):
             for layer, values in paper.items():
                 sr, ms = values[mode_index]
-                cfg = TeamConfig.preset("libero_10", merge_layer=layer, merge_mode=mode)
+                extra = dict(merge_layer=layer, merge_mode=mode)
+                cfg = TeamConfig.preset("libero_10", **extra)
                 rows.append(Row(f"{mode}@{layer}", f"token {'merging' if mode == 'merge' else 'pruning'}, layer {layer}",
-                                cfg, PaperValue(sr, ms, 80)))
+                                cfg, PaperValue(sr, ms, 80), overrides=extra, base="libero_10"))
         return rows
     if suite not in TeamConfig.preset_names():
         raise ValueError(f"--study {study} uses the suite's preset: suite must be one of "
@@ -118,15 +149,16 @@ def study_rows(study: str, suite: str) -> list[Row]:
         for tau, (sr, ms, patches) in enumerate(table):
             rows.append(Row(f"tau={tau}", f"tau = {tau} ({_SUITE_COLUMN[suite]}, u = "
                             f"{TeamConfig.preset(suite).context_ratio:g})", TeamConfig.preset(suite, tau=tau),
-                            PaperValue(sr, ms, patches), preset=suite))
+                            PaperValue(sr, ms, patches), preset=suite, overrides={"tau": tau}, base=suite))
         return rows
     # budget: the suite's preset with the final token count M swept (Table 2's last rows for LIBERO-10)
     paper_m = {50: (88.3, 71.6, 50), 80: (93.8, 72.8, 80), 110: (92.8, 73.7, 110), 130: (93.8, 74.1, 140)}
     rows = [_full(), Row("no-merge", "stage 1 only (no merge)", TeamConfig.preset(suite, merge_budget=None),
-                         preset=suite)]
+                         preset=suite, overrides={"merge_budget": None}, base=suite)]
     for m in paper_m:
         paper = PaperValue(*paper_m[m]) if suite == "libero_10" else PaperValue()
-        rows.append(Row(f"M={m}", f"merge to top-{m}", TeamConfig.preset(suite, merge_budget=m), paper, preset=suite))
+        rows.append(Row(f"M={m}", f"merge to top-{m}", TeamConfig.preset(suite, merge_budget=m), paper, preset=suite,
+                        overrides={"merge_budget": m}, base=suite))
     return rows
 
 
@@ -152,19 +184,23 @@ class RowResult:
         return f"{self.successes}/{self.episodes} ({100 * self.successes / self.episodes:.0f} %)"
 
 
-def _row_policy(base: Any, row: Row, depth: int) -> Any:
-    """The base policy's model with ``row``'s method attached, identified as that row."""
+def _row_policy(base: Any, row: Row, depth: int, family: Any) -> Any:
+    """The base policy's model with ``row``'s method attached (the family's transfer of the
+    row's preset), identified as that row, in the family's policy."""
     import team_vla
-    from team_vla.eval.policy import OFTPolicy, fit_to_depth
+    from team_vla.eval.policy import fit_to_depth
 
-    if row.config is None:
+    config = row.config_for(family, base.model)
+    if config is None:
         team_vla.compress(base.model, None)
         info = dataclasses.replace(base.info, method="none", preset=None, config={})
     else:
-        cfg = fit_to_depth(row.config, depth)
+        cfg = fit_to_depth(config, depth)
         team_vla.compress(base.model, cfg)
         info = dataclasses.replace(base.info, method="team", preset=row.preset, config=dataclasses.asdict(cfg))
-    return OFTPolicy(base.model, base.unnorm_key, info)
+    policy = family.make_policy(base.model, getattr(base, "unnorm_key", None), info)
+    policy.warmup = None
+    return policy
 
 
 @dataclass
@@ -186,35 +222,36 @@ def run_ablation(
     study: str,
     plan: Any,
     store: Any,
+    spec: Any,
     *,
-    checkpoint: str | None = None,
-    random_model: str | None = None,
-    layers: int | None = None,
-    device: str = "cpu",
-    dtype: str | None = None,
     version: str = "",
     progress: bool = False,
     log: Callable[[str], None] | None = None,
     env_factory: Callable[[Any], Any] | None = None,
     tasks: Sequence[Any] | None = None,
     simulator: dict[str, str] | None = None,
+    only: Sequence[str] | None = None,
 ) -> Ablation:
-    """Evaluate every row of ``study`` (an :class:`~team_vla.eval.runner.EvalPlan` each) into ``store``."""
+    """Evaluate every row of ``study`` (an :class:`~team_vla.eval.runner.EvalPlan` each) into
+    ``store`` on ``spec``'s model (a :class:`~team_vla.families.PolicySpec`; its method is
+    the rows'). A random model of a family that takes ``layers`` gets the 7B's 32 unless the
+    spec names a depth. ``only``: the keys of the rows to run (None: every row)."""
     from team_vla.compress.api import backbone_depth
     from team_vla.eval.libero_env import make_env, simulator_versions
+    from team_vla.eval.report import mean_layer_lengths, aggregate
     from team_vla.eval.runner import run_eval, run_spec_for
-    from team_vla.families import PolicySpec, build_policy
-    from team_vla.flops.projection import flops_percent_7b
-    from team_vla.eval.report import aggregate
+    from team_vla.families import build_policy
+    from team_vla.flops.projection import flops_percent_7b, run_flops_percent
 
-    rows = study_rows(study, plan.suite)
-    if random_model is not None and layers is None:
-        layers = RANDOM_ABLATION_LAYERS
-    base = build_policy(PolicySpec(suite=plan.suite, checkpoint=checkpoint, random_model=random_model, method="none",
-                                   device=device, dtype=dtype, layers=layers if random_model is not None else None))
+    family = spec.entry
+    check_study(study, family)
+    rows = select_rows(study_rows(study, plan.suite), only)
+    if spec.random_model is not None and spec.layers is None and "layers" in family.takes:
+        spec = spec.replace(layers=RANDOM_ABLATION_LAYERS)
+    base = build_policy(spec.replace(suite=plan.suite, method="none", preset=None, options={}))
     depth = backbone_depth(base.model)
     sim = simulator_versions() if simulator is None else simulator
-    policies = [_row_policy(base, row, depth) for row in rows]
+    policies = [_row_policy(base, row, depth, family) for row in rows]
     keys = [run_spec_for(plan, p.info, sim).key for p in policies]
     clash = [(a.key, b.key) for i, a in enumerate(rows) for j, b in enumerate(rows) if i < j and keys[i] == keys[j]]
     if clash:
@@ -224,7 +261,7 @@ def run_ablation(
     for row, policy in zip(rows, policies, strict=True):
         if log is not None:
             log(f"== row {row.key}: {row.label}")
-        _row_policy(base, row, depth)  # attach this row's method to the shared model
+        _row_policy(base, row, depth, family)  # attach this row's method to the shared model
         outcome = run_eval(plan, policy, store, version=version, progress=progress, env_factory=env_factory or make_env,
                            tasks=tasks, log=log, simulator=sim)
         result = RowResult(row, outcome.run_key, ran=outcome.ran, skipped=outcome.skipped)
@@ -234,8 +271,13 @@ def run_ablation(
         result.episodes, result.successes, result.errors = agg.episodes, agg.successes, agg.errors
         result.kept_stage1, result.kept_stage2 = agg.kept_stage1, agg.kept_stage2
         instructions = [r["instruction"] for r in finished]
-        result.flops_percent_7b = flops_percent_7b(policy.info.method, policy.info.config, result.kept_stage1,
-                                                   result.kept_stage2, depth, instructions)
+        if family.name == "oft":  # the 7B schedule rebuilt from the two kept counts, as before
+            result.flops_percent_7b = flops_percent_7b(policy.info.method, policy.info.config, result.kept_stage1,
+                                                       result.kept_stage2, depth, instructions)
+        else:  # another family's own full shape, from the run's measured per-layer lengths
+            result.flops_percent_7b = run_flops_percent(policy.info.method, policy.info.config, policy.info.model_id,
+                                                        result.kept_stage1, result.kept_stage2, instructions,
+                                                        mean_layer_lengths(finished))
         results.append(result)
     return Ablation(study, plan.suite, base.info.model_id, depth, plan.step_cap, plan.trials, plan.tasks, results)
 

@@ -27,7 +27,10 @@ def command_line(args: argparse.Namespace) -> str:
     """The ``team-vla ablate`` command that reproduces this run (for the written tables)."""
     parts = ["team-vla", "ablate", "--study", args.study, "--suite", args.suite]
     parts += ["--checkpoint", args.checkpoint] if args.checkpoint else ["--random-model", args.random_model]
-    for flag, value in (("--layers", args.layers), ("--tasks", args.tasks), ("--trials", args.trials),
+    if getattr(args, "model", None) is not None:
+        parts += ["--model", args.model]
+    for flag, value in (("--layers", args.layers), ("--rows", getattr(args, "rows", None)), ("--tasks", args.tasks),
+                        ("--trials", args.trials),
                         ("--max-steps", args.max_steps), ("--db", args.db)):
         if value is not None:
             parts += [flag, str(value)]
@@ -48,10 +51,15 @@ def register(sub: Any) -> None:
     p.add_argument("--study", required=True, help=f"one of {', '.join(STUDIES)}")
     p.add_argument("--suite", required=True, help="LIBERO suite (tau and budget: one with a TEAM preset)")
     model = p.add_mutually_exclusive_group(required=True)
-    model.add_argument("--checkpoint", metavar="DIR", help="folder of an OpenVLA-OFT LIBERO checkpoint")
-    model.add_argument("--random-model", metavar="NAME", help="random weights: 'tiny'")
+    from team_vla.cli.model_args import add_family_argument, random_model_help
+
+    model.add_argument("--checkpoint", metavar="DIR", help="folder of a LIBERO checkpoint (--model: its family)")
+    model.add_argument("--random-model", metavar="NAME", help=random_model_help("random weights"))
+    add_family_argument(p)
     p.add_argument("--layers", type=int, default=None,
                    help=f"random model's backbone depth (default {RANDOM_ABLATION_LAYERS}, the 7B's)")
+    p.add_argument("--rows", default=None, metavar="KEY,KEY", help="run only these rows of the study (their keys, e.g. "
+                   "full,tau=1; default: every row)")
     p.add_argument("--tasks", default="all", help="task ids: 'all' (default), '0,3', '2-5'")
     p.add_argument("--trials", type=int, default=50, help="trials per task, 1..50")
     p.add_argument("--max-steps", type=int, default=None, help="cap on policy steps per episode (smoke runs)")
@@ -83,12 +91,20 @@ def cmd_ablate(args: argparse.Namespace) -> int:
         raise ValueError(f"--study {args.study!r}: expected one of {', '.join(STUDIES)}")
     if args.suite not in SUITES:
         raise ValueError(f"--suite {args.suite!r}: unknown suite; expected one of {', '.join(SUITES)}")
-    if args.random_model is not None and args.random_model != "tiny":
-        raise ValueError(f"--random-model {args.random_model!r}: expected tiny")
+    from team_vla.bench.ablate import check_study
+    from team_vla.cli.model_args import family_of, policy_spec
+
+    family = family_of(args)
+    check_study(args.study, family)  # a study that does not apply says so, before anything loads
     if args.layers is not None:
         if args.random_model is None:
             raise ValueError("--layers only applies to --random-model")
+        if "layers" not in family.takes:
+            raise ValueError(f"--layers does not apply to {family.title} (its random model has its own depth)")
         int_in("--layers", args.layers, 1, 64)
+    if args.latency and family.name != "oft":
+        raise ValueError(f"--latency times OpenVLA-OFT at the 7B shape; for {family.title} run team-vla bench "
+                         f"--model {family.name}")
     if args.checkpoint is not None and not Path(args.checkpoint).expanduser().is_dir():
         raise ValueError(f"--checkpoint {args.checkpoint}: folder not found")
     if args.latency_layers is not None:
@@ -103,16 +119,21 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     int_in("--repeats", args.repeats, 1, 1000)
     int_in("--warmup", args.warmup, 0, 1000)
     check_device(args.device)
-    study_rows(args.study, args.suite)  # a suite without a preset fails here, before anything loads
+    from team_vla.bench.ablate import select_rows
+
+    only = [k.strip() for k in args.rows.split(",") if k.strip()] if args.rows is not None else None
+    select_rows(study_rows(args.study, args.suite), only)  # a suite without a preset, a bad row: before anything loads
     plan = EvalPlan(suite=args.suite, tasks=parse_tasks(args.tasks, spec.num_tasks),
                     trials=int_in("--trials", args.trials, 1, NUM_INIT_STATES), max_steps=args.max_steps,
                     seed=int_in("--seed", args.seed, 0, 2**31 - 1))
     out = out_dir(args.out)
     store = ResultStore(args.db)
     try:
-        ablation = run_ablation(args.study, plan, store, checkpoint=args.checkpoint, random_model=args.random_model,
-                                layers=args.layers, device=args.device, dtype=args.dtype,
-                                version=team_vla.__version__, progress=not args.no_progress, log=log)
+        model_spec = policy_spec(args, args.suite, method="none")
+        if args.layers is not None:
+            model_spec = model_spec.replace(layers=args.layers)
+        ablation = run_ablation(args.study, plan, store, model_spec, version=team_vla.__version__,
+                                progress=not args.no_progress, log=log, only=only)
     finally:
         store.close()
     if args.latency:

@@ -29,8 +29,10 @@ def register(sub: Any) -> None:
     p.add_argument("--fallback-layers", type=int, default=None, help="decoder layers of the no-bf16 CPU fallback (4)")
     p.add_argument("--truncate-layers", type=int, default=None,
                    help="time the 7B width with only N decoder layers (labelled [TRUNCATED]; saves time)")
-    p.add_argument("--model", default="oft", help="oft (default) or openvla (the original OpenVLA: prefill and "
-                   "decode timed apart; float32 at the 7B width with --fallback-layers layers, default 4)")
+    p.add_argument("--model", default="oft", help="a registered family: oft (default: the 7B-shaped table and Figure 5), "
+                   "openvla (--config full: prefill and decode timed apart, float32 at the 7B width with "
+                   "--fallback-layers layers, default 4), or any family's random model through its policy "
+                   "(--config tiny; pi0 / pi05 also --config full: the 3.5 B shape): bench_<family>.md / .json")
     p.add_argument("--towers", default=None, metavar="SPEC",
                    help="also run every configuration with this tower method (docs/towers.md): NAME or "
                    "NAME:KEY=VALUE[:KEY=VALUE...], e.g. tome:r=14 or tome:r=10,-1 (ToMe's (r, inflection))")
@@ -127,6 +129,39 @@ def bench_compiled(args: argparse.Namespace, methods: list[str] | None) -> int:
     return 0
 
 
+def bench_family(args: argparse.Namespace, methods: list[str] | None) -> int:
+    """``--model FAMILY``: :func:`team_vla.bench.family_bench.run_family_bench` on the family's
+    random model of that size, markdown + JSON out."""
+    import json
+
+    from team_vla.bench.family_bench import family_markdown, run_family_bench
+    from team_vla.bench.output import out_dir
+    from team_vla.cli.common import CliError, log
+    from team_vla.families import PolicySpec, get
+
+    entry = get(args.model)
+    name = entry.tiny if args.config == "tiny" else f"{entry.name}-full"
+    if name not in entry.random_models:
+        raise CliError(f"--model {entry.name} --config {args.config}: its random models are "
+                       f"{', '.join(entry.random_models)} (use --config tiny)")
+    for flag, value in (("--fallback-layers", args.fallback_layers), ("--truncate-layers", args.truncate_layers)):
+        if value is not None:
+            raise CliError(f"{flag} applies to --model oft / openvla")
+    try:
+        spec = PolicySpec(random_model=name, dtype=args.dtype, device=args.device)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    out = out_dir(args.out)
+    result = run_family_bench(spec, methods, repeats=args.repeats, warmup=args.warmup, log=log)
+    result["command"] = command_line(args)
+    (out / f"bench_{entry.name}.json").write_text(json.dumps(result, indent=2))
+    text = family_markdown(result, result["command"])
+    (out / f"bench_{entry.name}.md").write_text(text)
+    print(text, end="")
+    print(f"wrote {out / f'bench_{entry.name}.md'}, {out / f'bench_{entry.name}.json'}", file=sys.stderr)
+    return 0
+
+
 def torch_dtype(name: str) -> Any:
     import torch
 
@@ -155,8 +190,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     check_device(args.device)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
     model = getattr(args, "model", "oft")
-    if model not in ("oft", "openvla"):
-        raise ValueError(f"--model {model!r}: expected oft or openvla")
+    from team_vla.families import available
+
+    if model not in available():
+        raise ValueError(f"--model {model!r}: expected one of {', '.join(available())}")
     compile_mode = getattr(args, "compile", None)
     if compile_mode is None:
         for flag, value in (("--queries", getattr(args, "queries", None)), ("--frames", getattr(args, "frames", None)),
@@ -169,8 +206,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for flag in ("towers", "configs"):
         if getattr(args, flag, None) and (model != "oft" or compile_mode is not None):
             raise ValueError(f"--{flag} applies to the eager --model oft bench (pi0: benchmarks/pi0_speedup.py --towers)")
-    if model == "openvla":
+    if model == "openvla" and args.config == "full":
         return bench_openvla(args, methods)
+    if model != "oft":
+        return bench_family(args, methods)
     if compile_mode is not None:
         return bench_compiled(args, methods)
     from team_vla.bench.harness import select_specs

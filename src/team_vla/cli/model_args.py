@@ -50,7 +50,8 @@ def family_of(args: argparse.Namespace) -> Any:
         try:
             owner = family_of_random_model(random_model)
         except ValueError:
-            raise CliError(f"--random-model {random_model!r}: expected one of {', '.join(random_model_names())}") from None
+            names = ", ".join(random_model_names())
+            raise CliError(f"--random-model {random_model!r}: expected one of {names}") from None
         if entry is not None and owner.name != entry.name:
             raise CliError(f"--model {entry.name} with --random-model {random_model!r}: expected "
                            f"{', '.join(entry.random_models)}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 from team_vla.serve import limits as L
@@ -39,6 +40,10 @@ def register(sub: Any) -> None:
                    help="openpi protocol: a connection that sends no whole frame this long is closed (default 600)")
     p.add_argument("--seed", type=int, default=0,
                    help="pi0: the seed every episode's noise generator starts from (default 0)")
+    p.add_argument("--tokenizer", metavar="FILE", default=None,
+                   help="pi0: PaliGemma tokenizer.model if the folder has none")
+    p.add_argument("--pi0-option", metavar="KEY=VALUE", action="append", default=None,
+                   help="pi0: a checkpoint convention the folder does not state (as team-vla eval; docs/pi0.md)")
     p.add_argument("--method", default="team",
                    help="compression method: 'team' (default), 'none', or any of team_vla.methods.available()")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
@@ -110,13 +115,13 @@ def validate_serve_args(args: argparse.Namespace) -> Any:
         raise CliError(f"--suite {args.suite!r}: unknown suite; expected one of {', '.join(SUITES)}")
     options = check_method_args(args)
     if args.checkpoint is not None:
-        from pathlib import Path
-
         folder = Path(args.checkpoint).expanduser()
         if not folder.is_dir():
             raise CliError(f"--checkpoint {folder}: folder not found")
     if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
         raise CliError(f"--dtype {args.dtype!r}: expected bfloat16, float32 or float16")
+    if args.tokenizer is not None and not Path(args.tokenizer).expanduser().is_file():
+        raise CliError(f"--tokenizer {args.tokenizer}: file not found (PaliGemma's SentencePiece tokenizer.model)")
     spec = policy_spec(args, args.suite, options)
     protocol = args.protocol or ("openpi" if spec.entry.wire == OPENPI_WIRE else "json")
     check_served(spec.entry, protocol)

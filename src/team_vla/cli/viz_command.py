@@ -40,8 +40,13 @@ def register(sub: Any) -> None:
     p.add_argument("--task", type=int, default=None, help="with --suite: the task id (0-based)")
     p.add_argument("--instruction", default=None, help="the task text (default with --suite: the task's own)")
     model = p.add_mutually_exclusive_group(required=True)
-    model.add_argument("--checkpoint", metavar="DIR", help="folder of an OpenVLA-OFT LIBERO checkpoint")
-    model.add_argument("--random-model", metavar="NAME", help="random weights, no files needed: 'tiny'")
+    from team_vla.cli.model_args import add_family_argument, random_model_help
+
+    model.add_argument("--checkpoint", metavar="DIR", help="folder of a LIBERO checkpoint (--model: its family)")
+    model.add_argument("--random-model", metavar="NAME", help=random_model_help())
+    add_family_argument(p)
+    p.add_argument("--tokenizer", metavar="FILE", default=None,
+                   help="pi0: PaliGemma tokenizer.model if the folder has none")
     p.add_argument(
         "--method", nargs="+", action="extend", default=[], metavar="NAME",
         help="other methods to show per pruning point, e.g. --method fastv sparsevlm",
@@ -102,8 +107,11 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
         for option, path in (("--frame", args.frame), ("--wrist", args.wrist)):
             if path is not None and not Path(path).expanduser().is_file():
                 raise CliError(f"{option} {path}: file not found")
-    if args.random_model is not None and args.random_model != "tiny":
-        raise CliError(f"--random-model {args.random_model!r}: expected tiny")
+    from team_vla.cli.model_args import family_of
+
+    entry = family_of(args)
+    if args.wrist is not None and len(entry.views) < 2:
+        raise CliError(f"--wrist: the {entry.title} model reads the {', '.join(entry.views)} only")
     if args.checkpoint is not None and not Path(args.checkpoint).expanduser().is_dir():
         raise CliError(f"--checkpoint {args.checkpoint}: folder not found")
     if args.dtype is not None and args.dtype not in ("bfloat16", "float32", "float16"):
@@ -146,18 +154,16 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- the run
-def _model(args: argparse.Namespace) -> tuple[Any, str]:
-    import torch
+def _policy(args: argparse.Namespace) -> tuple[Any, str]:
+    """The spec's model without a method (wrapped in its family's policy) and its label."""
+    from team_vla.cli.model_args import policy_spec
+    from team_vla.families import build_policy
 
-    from team_vla.models.openvla_oft import OFTConfig, OpenVLAOFT
-
-    dtypes = {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}
+    spec = policy_spec(args, args.suite or DEFAULT_PRESET, method="none").replace(preset=None)
+    policy = build_policy(spec)
     if args.checkpoint is not None:
-        folder = Path(args.checkpoint).expanduser()
-        model = OpenVLAOFT.from_pretrained(folder, dtype=dtypes[args.dtype or "bfloat16"], device=args.device)
-        return model, f"checkpoint {folder.resolve().name}"
-    model = OpenVLAOFT.random(OFTConfig.tiny(), seed=0, dtype=dtypes[args.dtype or "float32"], device=args.device)
-    return model, "random tiny OpenVLA-OFT (seed 0)"
+        return policy, f"checkpoint {Path(args.checkpoint).expanduser().resolve().name}"
+    return policy, f"random {args.random_model} {spec.entry.title} (seed 0)"
 
 
 def _scene(args: argparse.Namespace) -> Any:
@@ -212,30 +218,36 @@ def _towers(model: Any, frames: list[np.ndarray], views: list[str], scene: Any, 
     }
 
 
+def policy_family(args: argparse.Namespace) -> Any:
+    from team_vla.cli.model_args import family_of
+
+    return family_of(args)
+
+
 def cmd_viz(args: argparse.Namespace) -> int:
     from team_vla.compress.api import backbone_depth, make_compressor, make_options
     from team_vla.compress.wrappers.kept_trace import trace_kept
     from team_vla.compress.team_trace import trace_team
     from team_vla.eval.policy import fit_to_depth
-    from team_vla.models.prismatic.stats import suite_unnorm_key
     from team_vla.viz.figures import method_figure, team_figure
-    from team_vla.viz.scene import VIEW_NAMES, displayed_frames, query
+    from team_vla.viz.scene import displayed_frames, query
 
     options = validate(args)
     scene = _scene(args)  # LIBERO problems surface before the model loads
-    model, model_label = _model(args)
+    policy, model_label = _policy(args)
+    model, family = policy.model, policy_family(args)
     if getattr(args, "towers_spec", None) is not None:
         import team_vla
 
         team_vla.compress_towers(model, args.towers_spec)  # kept by every trace below (compress keeps the towers)
         model_label += f" + towers {args.towers}"
-    unnorm_key = suite_unnorm_key(model.norm_stats, args.suite) if args.suite is not None else None
-    forward = query(model, scene, unnorm_key)
+    unnorm_key = getattr(policy, "unnorm_key", None)  # the suite's (default libero_spatial): OpenVLA un-normalises
+    forward = query(model, scene, unnorm_key, family.name)
     depth = backbone_depth(model)
-    config = fit_to_depth(make_options("team", preset=args.preset, **options["team"]), depth)
+    config = fit_to_depth(family.team_preset(model, args.preset, options["team"]), depth)
     trace = trace_team(model, config, forward)
-    frames = displayed_frames(scene, model.processor)
-    views = list(VIEW_NAMES[: len(frames)]) if len(frames) <= len(VIEW_NAMES) else [f"view {i}" for i in range(len(frames))]
+    frames = displayed_frames(scene, model, family.name)
+    views = list(family.views)
     out = Path(args.out).expanduser()
     out.mkdir(parents=True, exist_ok=True)
     caption = RANDOM_CAPTION if args.random_model else model_label

@@ -112,7 +112,7 @@ def summarize(store: ResultStore | MergedResults) -> dict[str, Any]:
                 "tasks": task_entries,
             }
         )
-        out[-1]["layer_lengths"] = _layer_lengths(finished)
+        out[-1]["layer_lengths"] = mean_layer_lengths(finished)
         out[-1]["flops_percent_7b"] = _flops_7b(out[-1], finished)
     paths = getattr(store, "paths", [store.path])  # several when merged
     return {"database": str(store.path), "databases": [str(p) for p in paths], "runs": out}
@@ -127,7 +127,7 @@ def _flops_7b(run: dict[str, Any], finished: list[Any]) -> float | None:
                              total["kept_stage2"], [r["instruction"] for r in finished], run["layer_lengths"])
 
 
-def _layer_lengths(rows: list[Any]) -> dict[str, Any] | None:
+def mean_layer_lengths(rows: list[Any]) -> dict[str, Any] | None:
     """Per-layer (tokens, keys, MLP tokens) means over every query of the run, or None unless
     every episode stored them (episodes written before schema 3, or through a policy that
     traces none, have none: a mean over some of the queries would not match the kept counts)."""

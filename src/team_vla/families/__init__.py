@@ -33,7 +33,7 @@ Adding a family
 3. Its module name added to the import line below (registration order = listing order).
 
 Nothing else changes: the README's families x surfaces table
-(:func:`team_vla.families.table.surface_table`) and the tests over every surface
+(:func:`team_vla.cli.families_table.surface_table`) and the tests over every surface
 (``tests/test_families_surfaces.py``) pick the new entry up from here.
 """
 

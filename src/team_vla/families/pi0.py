@@ -39,7 +39,11 @@ def _loader(pi05: bool) -> Any:
 def _random(spec: Any, dtype: Any) -> Any:
     from team_vla.models.pi0 import Pi0, Pi0Config
 
-    config = Pi0Config.tiny(pi05=spec.family == "pi05")
+    pi05 = spec.family == "pi05"
+    if spec.random_model.endswith("-full"):  # openpi's LIBERO shape (3.5 B): the benchmarks' model
+        config = Pi0Config.pi05() if pi05 else Pi0Config.pi0()
+    else:
+        config = Pi0Config.tiny(pi05=pi05)
     net = Pi0.random(config, seed=spec.model_seed, dtype=dtype, device=spec.device)
     if spec.tokenizer is not None:
         from team_vla.models.pi0.tokenizer import Pi0Tokenizer
@@ -77,12 +81,29 @@ def _prompt_room(model: Any) -> int:
     return int(model.config.max_token_len) - 2  # BOS and the closing "\n" take two of the prompt's slots
 
 
+def _view_pixels(model: Any, frames: Any) -> list[Any]:
+    """openpi's LIBERO images: rotated 180 degrees, resized with padding."""
+    from team_vla.models.pi0.protocol import libero_frame
+
+    return [libero_frame(f, int(model.config.vision.image_size)) for f in frames]
+
+
+def _one_query(model: Any, frames: Any, instruction: str, state: Any, key: str | None) -> Any:
+    """One ``predict_action`` (the prefix, then the expert's steps); the raw zero state when
+    it is unknown (it enters the expert, and pi0.5's prompt only with ``state_in_prompt``)."""
+    import numpy as np
+
+    raw = np.zeros(8) if state is None else state
+    return lambda: model.predict_action(list(frames), instruction, raw)
+
+
 def _entry(name: str, title: str, pi05: bool) -> Family:
     return Family(
-        name=name, title=title, models="team_vla.models.pi0", random_models=(f"{name}-tiny",),
+        name=name, title=title, models="team_vla.models.pi0", random_models=(f"{name}-tiny", f"{name}-full"),
         views=("agent view", "wrist view"), wire="pi0", load=_loader(pi05), random=_random, model_tag=_tag,
         make_policy=_policy, team_preset=_preset, unnorm_key=lambda model, suite: None, forward_flops=_flops,
-        prompt_room=_prompt_room, dtypes=("bfloat16", "float32"), takes=frozenset({"tokenizer", "conventions"}),
+        prompt_room=_prompt_room, view_pixels=_view_pixels, one_query=_one_query, dtypes=("bfloat16", "float32"),
+        takes=frozenset({"tokenizer", "conventions"}), studies=("layer", "tau", "budget"),
     )
 
 

@@ -49,7 +49,35 @@ def _prompt_room(model: Any) -> int:
     return int(config.text.max_position_embeddings) - fixed
 
 
+def _view_pixels(model: Any, frames: Any) -> list[Any]:
+    """The frames its towers read: LIBERO's pipeline (rotate, JPEG, resize, centre crop)."""
+    from team_vla.models.prismatic.image import libero_pipeline
+
+    proc = model.processor
+    return [libero_pipeline(f, proc.image_size, center_crop=proc.center_crop) for f in frames]
+
+
 # ---------------------------------------------------------------------- OpenVLA-OFT
+def _oft_query(model: Any, frames: Any, instruction: str, state: Any, key: str | None) -> Any:
+    """One ``forward_tokens`` on the processor's output; the state normalised with ``key``'s
+    statistics (the normalised zero state when it is unknown, e.g. for a picture)."""
+    import torch
+
+    proc = model.processor([list(frames)], [instruction])
+    if state is None:
+        proprio = torch.zeros(1, model.config.proprio_dim, dtype=torch.float32)
+    else:
+        key = model.resolve_unnorm_key(key)
+        proprio = torch.from_numpy(model.normalize_proprio(state[None], key)).to(torch.float32)
+
+    def forward() -> Any:
+        return model.forward_tokens(proc["input_ids"], proc["pixel_values"], proprio,
+                                    attention_mask=proc["attention_mask"], instruction_mask=proc["instruction_mask"])
+
+    return forward
+
+
+
 def _oft_load(folder: Path, spec: Any, dtype: Any) -> Any:
     from team_vla.models.openvla_oft import OpenVLAOFT
 
@@ -85,11 +113,18 @@ OFT = register(Family(
     name="oft", title="OpenVLA-OFT", models="team_vla.models.openvla_oft", random_models=("tiny",),
     views=("agent view", "wrist view"), wire="oft", load=_oft_load, random=_oft_random, model_tag=lambda m: "",
     make_policy=_oft_policy, team_preset=_oft_preset, unnorm_key=_unnorm_key, forward_flops=_oft_flops,
-    prompt_room=_prompt_room, takes=frozenset({"layers", "unnorm_key"}),
+    prompt_room=_prompt_room, view_pixels=_view_pixels, one_query=_oft_query,
+    takes=frozenset({"layers", "unnorm_key"}),
 ))
 
 
 # ---------------------------------------------------------------------- the original OpenVLA
+def _openvla_query(model: Any, frames: Any, instruction: str, state: Any, key: str | None) -> Any:
+    """One ``predict_action`` on the agent view: the prefill, then the decode steps."""
+    return lambda: model.predict_action(frames[0], instruction, unnorm_key=key)
+
+
+
 def _openvla_load(folder: Path, spec: Any, dtype: Any) -> Any:
     from team_vla.models.openvla import OpenVLA
 
@@ -123,5 +158,6 @@ OPENVLA = register(Family(
     name="openvla", title="OpenVLA", models="team_vla.models.openvla", random_models=("openvla-tiny",),
     views=("agent view",), wire="openvla", load=_openvla_load, random=_openvla_random,
     model_tag=lambda m: "[openvla]", make_policy=_openvla_policy, team_preset=_openvla_preset,
-    unnorm_key=_unnorm_key, forward_flops=_openvla_flops, prompt_room=_prompt_room, takes=frozenset({"layers", "unnorm_key"}),
+    unnorm_key=_unnorm_key, forward_flops=_openvla_flops, prompt_room=_prompt_room, view_pixels=_view_pixels,
+    one_query=_openvla_query, takes=frozenset({"layers", "unnorm_key"}), studies=("layer", "tau", "budget"),
 ))

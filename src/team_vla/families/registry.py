@@ -64,6 +64,8 @@ class Family:
     unnorm_key: Callable[[Any, str], str | None]
     forward_flops: Callable[[Any, Lengths, int], float]
     prompt_room: Callable[[Any], int]
+    view_pixels: Callable[[Any, Any], list[Any]]
+    one_query: Callable[[Any, Any, str, Any, str | None], Callable[[], Any]]
     dtypes: tuple[str, ...] = ("bfloat16", "float32", "float16")
     checkpoint_dtype: str = "bfloat16"
     random_dtype: str = "float32"

@@ -76,10 +76,31 @@ def _prompt_room(model: Any) -> int:
     return int(model.config.tokenizer_max_length) - 1  # the closing "\n" takes one slot
 
 
+def _view_pixels(model: Any, frames: Any) -> list[Any]:
+    """What the tower reads of each view: flipped in H and W, resized with padding (uint8 for the figure)."""
+    import numpy as np
+    import torch
+
+    from team_vla.models.smolvla.processor import frame_to_model_image
+
+    size = int(model.config.vision.image_size)
+    images = [((frame_to_model_image(f, size) + 1) * 127.5).round().clamp(0, 255).to(torch.uint8) for f in frames]
+    return [np.asarray(img.permute(1, 2, 0)) for img in images]
+
+
+def _one_query(model: Any, frames: Any, instruction: str, state: Any, key: str | None) -> Any:
+    """One ``predict_action`` (the prefix, then the expert's steps); the zero state when unknown."""
+    import numpy as np
+
+    raw = np.zeros(8) if state is None else state
+    return lambda: model.predict_action(list(frames), instruction, raw)
+
+
 SMOLVLA = register(Family(
     name="smolvla", title="SmolVLA", models="team_vla.models.smolvla", random_models=("smolvla-tiny",),
     views=("agent view", "wrist view"), wire="smolvla", load=_load, random=_random, model_tag=_tag, make_policy=_policy,
     team_preset=_preset, unnorm_key=lambda model, suite: None, forward_flops=_flops, prompt_room=_prompt_room,
+    view_pixels=_view_pixels, one_query=_one_query,
     dtypes=("float32",), checkpoint_dtype="float32", random_dtype="float32",
-    takes=frozenset({"tokenizer", "layers"}),
+    takes=frozenset({"tokenizer", "layers"}), studies=("layer", "tau", "budget"),
 ))

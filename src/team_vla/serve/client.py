@@ -120,6 +120,21 @@ class PolicyClient:
         self.last_stats = json.loads(stats) if stats else {}
         return decode_chunk(data)
 
+    def act_openvla(self, image: np.ndarray, instruction: str, episode: str | None = None, *, reset: bool = False,
+                    image_mode: str | None = None) -> np.ndarray:
+        """The original OpenVLA's payload (``team-vla serve --model openvla``): one agent-view
+        frame and the task; the answer, its one action, as a (1, action_dim) chunk."""
+        from team_vla.serve.wire import decode_arrays, encode_array
+
+        payload: dict[str, Any] = {"image": encode_array(np.asarray(image)), "instruction": instruction}
+        payload.update({k: v for k, v in (("episode", episode), ("image_mode", image_mode)) if v is not None})
+        if reset:
+            payload["reset"] = True
+        _, data, headers = self._request("POST", "/act", json.dumps(payload).encode("utf-8"))
+        stats = headers.get(STATS_HEADER.lower())
+        self.last_stats = json.loads(stats) if stats else {}
+        return np.asarray(decode_arrays(data)[0], dtype=np.float64).reshape(1, -1)
+
     def observe(self, images: Sequence[np.ndarray], instruction: str, state: Any, episode: str, *,
                 image_mode: str | None = None) -> None:
         """Post an executed env step's frames (no query at that step) to ``/observe``, for a
@@ -138,7 +153,7 @@ class RemotePolicy:
     raw env frames, so every query says ``"image_mode": "raw"``.
     """
 
-    def __init__(self, client: PolicyClient, unnorm_key: str, info: Any, needs_step_frames: bool = False) -> None:
+    def __init__(self, client: PolicyClient, unnorm_key: str | None, info: Any, needs_step_frames: bool = False) -> None:
         self.client, self.unnorm_key, self.info = client, unnorm_key, info
         self.episode: str | None = None
         self._first = True
@@ -209,9 +224,20 @@ def remote_policy(url: str, *, suite: str, unnorm_key: str | None = None, token:
     get_suite(suite)  # ValueError naming the suites
     client = PolicyClient(url, token=token)
     info = client.info()
-    if info.get("family", "oft") != "oft":
-        raise ValueError(f"the server at {url} serves the {info['family']!r} family (its own payload, one action per "
-                         "query); eval --server drives OpenVLA-OFT servers only: run eval --model openvla here instead")
+    family = info.get("family", "oft")
+    if family == "openvla":
+        raise ValueError(f"the server at {url} serves the 'openvla' family (its own payload, one action per query); "
+                         "eval --server drives OpenVLA-OFT and pi0 servers: run eval --model openvla here instead")
+    if family in ("pi0", "pi05"):  # one set of statistics; the actions are sent as predicted (openpi)
+        from team_vla.eval.pi0_policy import pi0_action_transform
+
+        if unnorm_key is not None:
+            raise ValueError(f"--unnorm-key: the server's {family} model has one set of action statistics")
+        pinfo = PolicyInfo(info["model_id"], info["method"], info.get("preset"), dict(info.get("config") or {}),
+                           str(info["device"]), str(info["dtype"]))
+        remote = RemotePolicy(client, None, pinfo, needs_step_frames=bool(info.get("needs_step_frames", False)))
+        remote.action_transform = pi0_action_transform  # type: ignore[attr-defined]
+        return remote
     keys = list(info.get("unnorm_keys") or [])
     try:
         default: str | None = suite_key(keys, suite)

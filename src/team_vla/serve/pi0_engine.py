@@ -88,5 +88,11 @@ class Pi0Engine:
                                   layer_lengths(stats, row), visual_tokens_in(stats, row), execute[i]))
         return answers
 
+    def layout(self) -> dict[str, int]:
+        """What ``/info`` says of the JSON payload's inputs and answers (``serve.pi0_serving``)."""
+        from team_vla.eval.pi0_policy import REPLAN_STEPS
+
+        return {"num_images": 2, "proprio_dim": 8, "chunk": REPLAN_STEPS, "action_dim": 7}
+
     def observe(self, prepared: Prepared) -> None:
         raise RequestError("observe", "the openpi protocol has no per-step frames")

@@ -76,6 +76,9 @@ def server_info(policy: Any, engine: Any, opts: ServeOptions, family: str = "oft
     import team_vla
 
     cfg = policy.model.config
+    layout = engine.layout() if hasattr(engine, "layout") else {
+        "num_images": int(cfg.num_images), "proprio_dim": 0 if family == "openvla" else int(cfg.proprio_dim),
+        "chunk": int(cfg.chunk), "action_dim": int(cfg.action_dim)}
     return {
         "name": "team-vla",
         "family": family,
@@ -90,10 +93,7 @@ def server_info(policy: Any, engine: Any, opts: ServeOptions, family: str = "oft
         "compile_warmup": _warmup_info(getattr(policy, "warmup", None)),
         "unnorm_keys": engine.unnorm_keys,
         "default_unnorm_key": engine.default_unnorm_key,
-        "num_images": int(cfg.num_images),
-        "proprio_dim": 0 if family == "openvla" else int(cfg.proprio_dim),
-        "chunk": int(cfg.chunk),
-        "action_dim": int(cfg.action_dim),
+        **layout,
         "max_batch": opts.max_batch,
         "max_wait_ms": opts.max_wait_ms,
         "max_queue": opts.max_queue,
@@ -226,14 +226,15 @@ def serve(spec: Any, opts: ServeOptions, log: Any = None) -> int:
     step told to ``log``), then serve it until SIGTERM/SIGINT; returns the exit status."""
     from team_vla.families import build_policy
     from team_vla.serve.app import create_app
-    from team_vla.serve.engine import Batcher, Engine, Sessions
-    from team_vla.serve.prepare import Preparer
+    from team_vla.serve.engine import Batcher, Sessions
+    from team_vla.serve.payloads import payload
 
     say = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    wire = payload(spec.entry.wire)  # the family's protocol: its preparer and engine
     policy = build_policy(spec, say)
     sessions = Sessions(policy.model.compressor, opts.max_episodes, opts.state_bytes, opts.state_ttl_s)
-    engine = Engine(policy.model, policy.unnorm_key, sessions)
-    preparer = Preparer(policy.model, opts.image_mode, opts.max_prompt_tokens)
+    engine = wire.engine(policy, sessions, opts)
+    preparer = wire.preparer(policy.model, opts.image_mode, opts.max_prompt_tokens)
     batcher = Batcher(engine, max_batch=opts.max_batch, max_wait_s=opts.max_wait_ms / 1e3, max_queue=opts.max_queue,
                       timeout_s=opts.request_timeout_s)
     info = {**server_info(policy, engine, opts, str(spec.family)), **preparer.describe()}

@@ -16,9 +16,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from team_vla.models.prismatic.image import check_frame, libero_pipeline, rotate_180
+from team_vla.models.prismatic.image import check_frame, rotate_180
 
-__all__ = ["Scene", "VIEW_NAMES", "load_png", "scene_from_pngs", "scene_from_libero", "displayed_frames", "query"]
+__all__ = ["Scene", "VIEW_NAMES", "load_png", "scene_from_pngs", "scene_from_libero", "displayed_frames", "model_views",
+           "query"]
 
 #: view names in the model's order (agent view, then wrist)
 VIEW_NAMES = ("agent view", "wrist view")
@@ -98,39 +99,35 @@ def scene_from_libero(
     )
 
 
-def displayed_frames(scene: Scene, processor: Any) -> list[np.ndarray]:
-    """The uint8 frames the towers read (rotated, JPEG, resized, cropped as the processor does)."""
-    return [libero_pipeline(f, processor.image_size, center_crop=processor.center_crop) for f in scene.raw]
+def model_views(scene: Scene, family: str = "oft") -> tuple[np.ndarray, ...]:
+    """The scene's frames of the views the family's model reads, in its order (LIBERO's agent
+    view alone for OpenVLA); a ValueError when the scene has fewer."""
+    from team_vla.families import get
 
-
-def query(model: Any, scene: Scene, unnorm_key: str | None = None) -> Callable[[], Any]:
-    """A zero-argument call running the model's forward pass on the scene (batch 1).
-
-    Inputs are built once (processor: tokens, instruction mask, pixel values; proprio
-    normalised with ``unnorm_key``'s statistics, zeros when the scene has no state).
-    """
-    import torch
-
-    views = model.config.num_images
-    if len(scene.raw) != views:
+    entry = get(family)
+    views = len(entry.views)
+    if len(scene.raw) < views:
         raise ValueError(
             f"the model reads {views} view(s) per query, the scene has {len(scene.raw)}"
             + (": give --wrist PNG as well" if views == 2 and len(scene.raw) == 1 else "")
         )
-    proc = model.processor([list(scene.raw)], [scene.instruction])
-    if scene.proprio is None:
-        proprio = torch.zeros(1, model.config.proprio_dim, dtype=torch.float32)
-    else:
-        key = model.resolve_unnorm_key(unnorm_key)
-        proprio = torch.from_numpy(model.normalize_proprio(scene.proprio[None], key)).to(torch.float32)
+    return scene.raw[:views]
 
-    def forward() -> Any:
-        return model.forward_tokens(
-            proc["input_ids"],
-            proc["pixel_values"],
-            proprio,
-            attention_mask=proc["attention_mask"],
-            instruction_mask=proc["instruction_mask"],
-        )
 
-    return forward
+def displayed_frames(scene: Scene, model: Any, family: str = "oft") -> list[np.ndarray]:
+    """The uint8 frames the family's towers read, one per view (for OpenVLA-OFT: rotated, JPEG,
+    resized, cropped as the processor does)."""
+    from team_vla.families import get
+
+    return get(family).view_pixels(model, model_views(scene, family))
+
+
+def query(model: Any, scene: Scene, unnorm_key: str | None = None, family: str = "oft") -> Callable[[], Any]:
+    """A zero-argument call running one query of the family's model on the scene (batch 1).
+
+    Inputs are built once; the state is the scene's (normalised with ``unnorm_key``'s
+    statistics) or, when the scene has none (a picture), the family's neutral one.
+    """
+    from team_vla.families import get
+
+    return get(family).one_query(model, model_views(scene, family), scene.instruction, scene.proprio, unnorm_key)
