@@ -153,7 +153,7 @@ def test_a_batch_gives_each_episode_its_own_noise_stream() -> None:
 
 @pytest.mark.parametrize(("argv", "needle"), [
     (["serve", "--random-model", "tiny", "--protocol", "openpi"], "--protocol openpi"),
-    (["serve", "--random-model", "pi05-tiny", "--protocol", "json"], "--protocol json"),
+    (["serve", "--random-model", "smolvla-tiny", "--protocol", "json"], "--protocol json"),  # pi0: served (JSON)
     (["serve", "--model", "pi0", "--random-model", "pi05-tiny"], "expected pi0-tiny"),
     (["serve", "--random-model", "pi0-tiny", "--dtype", "float16"], "dtype"),
     (["serve", "--random-model", "pi0-tiny", "--idle-timeout-s", "0"], "--idle-timeout-s"),
