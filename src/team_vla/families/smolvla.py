@@ -39,7 +39,8 @@ def _load(folder: Path, spec: Any, dtype: Any) -> Any:
 def _random(spec: Any, dtype: Any) -> Any:
     from team_vla.models.smolvla import SmolVLA, SmolVLAConfig
 
-    config = SmolVLAConfig.tiny()
+    # smolvla-full: SmolVLA's real shape (SmolVLM2-500M geometry, ~450 M parameters), the benchmarks' model
+    config = SmolVLAConfig.full() if spec.random_model.endswith("-full") else SmolVLAConfig.tiny()
     if spec.layers is not None:
         config = config.with_(num_vlm_layers=spec.layers)
     net = SmolVLA.random(config, seed=spec.model_seed, device=spec.device)
@@ -97,7 +98,7 @@ def _one_query(model: Any, frames: Any, instruction: str, state: Any, key: str |
 
 
 SMOLVLA = register(Family(
-    name="smolvla", title="SmolVLA", models="team_vla.models.smolvla", random_models=("smolvla-tiny",),
+    name="smolvla", title="SmolVLA", models="team_vla.models.smolvla", random_models=("smolvla-tiny", "smolvla-full"),
     views=("agent view", "wrist view"), wire="smolvla", load=_load, random=_random, model_tag=_tag, make_policy=_policy,
     team_preset=_preset, unnorm_key=lambda model, suite: None, forward_flops=_flops, prompt_room=_prompt_room,
     view_pixels=_view_pixels, one_query=_one_query,
