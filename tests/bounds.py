@@ -31,3 +31,20 @@ def reordered_rel_l2(layers: int, widest: int) -> float:
     if layers < 1 or widest < 1:
         raise ValueError(f"layers and widest must be >= 1, got {layers}, {widest}")
     return layers * math.sqrt(widest) * U32
+
+
+#: bfloat16 unit roundoff (8 significand bits: ``torch.finfo(bfloat16).eps / 2``)
+U16 = 2.0**-9
+
+
+def bf16_rounding_rel_l2(stores: int) -> float:
+    """The relative L2 by which a bfloat16 forward can sit from the float32 forward of the same
+    weights, or from another bfloat16 run of it (other kernels: a compiled graph, a native-bf16
+    CPU), when ``stores`` activations on the path to the output are each rounded to bfloat16:
+    each store moves its value by at most ``U16`` relative and the residual stream carries the
+    errors on, adding them: ``stores * U16``. Which kernels a CPU has (native bf16 dot products
+    accumulate in float32, emulated ones round their inputs) changes where inside that budget a
+    run lands, not the budget."""
+    if stores < 1:
+        raise ValueError(f"stores must be >= 1, got {stores}")
+    return stores * U16

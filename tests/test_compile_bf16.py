@@ -3,10 +3,13 @@ gap to float32.
 
 The reading of "within tolerance" for bf16: the compiled graphs (inductor fuses and reorders
 the bf16 arithmetic, so they round differently) may move the actions away from eager bf16, by
-a gap of bf16's own size: at most 1.5 times eager bf16's own gap to the float32 forward of the
-same weights (measured on an AMD Zen 2, tiny OFT: 0.70-0.93 times, rel. L2 0.011-0.015
-against 0.014-0.022; the margin leaves room for another CPU's bf16 kernels); the compiled
-forward also stays as close to float32 as that, and keeps the same tokens.
+a gap of bf16's own size: the bf16 rounding budget of the forward (``bounds.bf16_rounding_rel_l2``:
+one bf16 rounding per residual store on the path to the actions), which holds eager bf16's gap to
+the float32 forward of the same weights too; the compiled forward keeps the same tokens.
+Measured: on an AMD Zen 2 (no native bf16) compiled-vs-eager 0.011-0.015 against an eager gap of
+0.014-0.022; on an AMD EPYC with AVX512-BF16 the eager gap is smaller (0.013, its kernels
+accumulate in float32) and the compiled gap to float32 0.019: 1.5 times the eager gap, so a bound
+taken as a multiple of the eager gap held on one CPU only. The budget is 0.031.
 Inductor, so marked slow (CI's last pass): cold it compiles the towers, projector, head and
 the layer runs (~100 s on 2 cores).
 """
@@ -20,7 +23,8 @@ import torch
 
 import team_vla
 
-from compile_helpers import BUCKETS, episode, queries, rel_l2, tiny_oft
+from bounds import bf16_rounding_rel_l2
+from compile_helpers import BUCKETS, DEPTH, episode, queries, rel_l2, tiny_oft
 
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
@@ -35,14 +39,14 @@ def test_compiled_bfloat16_stays_within_eager_bfloat16s_gap_to_float32(name: str
     eager = episode(bf16, name, inputs, compiled=False)
     compiled = episode(bf16, name, inputs, compiled=True)
     assert bf16._graphs.met, "the compiled episode ran no layer run through a graph"
+    # two residual stores per block on the path: the towers' 2 blocks (compile_helpers' _tiny; DINOv2 and
+    # SigLIP side by side), the backbone's DEPTH layers, the projector + head's 2: 2 * (2 + 4 + 2) = 16, 0.031
+    budget = bf16_rounding_rel_l2(2 * (2 + DEPTH + 2))
     for r, e, c in zip(reference, eager, compiled):
         bf16_gap = rel_l2(e["actions"], r["actions"])
-        # bf16 stores every activation to 2**-9 relative: a few such roundings per layer over 4 layers and
-        # the head give percents (0.014-0.022 measured); 0.1 leaves room, a wrong kernel gives O(1)
-        assert 0 < bf16_gap < 0.1  # bf16 rounding is visible, and small
-        # compiled bf16 is another bf16 rounding of the same float32 function: its gap is eager bf16's own
-        # size (two independent roundings of one size differ by up to sqrt(2) of it: 1.5)
-        assert rel_l2(c["actions"], e["actions"]) <= 1.5 * bf16_gap
-        assert rel_l2(c["actions"], r["actions"]) <= 1.5 * bf16_gap
+        assert 0 < bf16_gap <= budget  # bf16 rounding is visible, and within its budget (a wrong kernel: O(1))
+        # compiled bf16 is another bf16 rounding of the same float32 function: within the same budget
+        assert rel_l2(c["actions"], e["actions"]) <= budget
+        assert rel_l2(c["actions"], r["actions"]) <= budget
         assert c["kept"] == e["kept"]
         assert c["seq"] == e["seq"]
