@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from team_vla.flops.stages import StageFlops, count_flops, per_sample, siglip_tower_flops
+from team_vla.flops.stages import StageFlops, count_flops, per_sample, prefix_layer_lengths, siglip_tower_flops
 
 __all__ = ["pi0_analytic_flops", "pi0_counted_flops", "pi0_trace_flops", "pi0_meta_model", "is_pi0"]
 
@@ -80,19 +80,8 @@ def pi0_analytic_flops(
     and the given prefix tokens entering each layer (``kv_len_per_layer``: the keys each
     layer ended with, which the expert attends to; ``mlp_len_per_layer``: tokens each MLP ran
     on, 0 = K/V only; None = the last layer K/V only, every other layer full)."""
-    depth = config.vlm.depth
-    for name, rows in (("seq_len_per_layer", seq_len_per_layer), ("kv_len_per_layer", kv_len_per_layer),
-                       ("mlp_len_per_layer", mlp_len_per_layer)):
-        if rows is not None and len(rows) != depth:
-            raise ValueError(f"{name} needs {depth} entries (one per prefix layer), got {len(rows)}")
-    if isinstance(views, bool) or not isinstance(views, int) or not 0 <= views <= config.num_views:
-        raise ValueError(f"views must be an integer in [0, {config.num_views}], got {views!r}")
-    keys = list(kv_len_per_layer) if kv_len_per_layer is not None else list(seq_len_per_layer)
-    mlps = list(mlp_len_per_layer) if mlp_len_per_layer is not None else [*seq_len_per_layer[:-1], 0]
-    bad = [i for i, (n, m) in enumerate(zip(seq_len_per_layer, mlps)) if m > n]
-    if bad:
-        raise ValueError(f"layer(s) {bad} have more MLP tokens than tokens entering them: mlp_len_per_layer must be "
-                         "<= seq_len_per_layer (0 = K/V only)")
+    keys, mlps = prefix_layer_lengths(config.vlm.depth, views, config.num_views, seq_len_per_layer, kv_len_per_layer,
+                                      mlp_len_per_layer)
     steps = config.num_steps if num_steps is None else num_steps
     p = config.vision.num_patches
     return StageFlops(

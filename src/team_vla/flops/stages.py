@@ -10,7 +10,7 @@ import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
-__all__ = ["StageFlops", "count_flops", "per_sample"]
+__all__ = ["StageFlops", "count_flops", "per_sample", "prefix_layer_lengths"]
 
 
 @dataclass
@@ -83,3 +83,29 @@ def siglip_tower_flops(v: Any, towers: Any = None) -> float:
     lengths = towers.lengths(v.num_hidden_layers, 0, (g, g))
     own = towers.matching_flops(v.num_hidden_layers, 0, (g, g), d // v.num_attention_heads, d)
     return patch + sum(vit_block_flops(a, m, d, v.intermediate_size) for a, m in lengths) + own
+
+
+def prefix_layer_lengths(
+    depth: int,
+    views: Any,
+    num_views: int,
+    seq_len_per_layer: Any,
+    kv_len_per_layer: Any = None,
+    mlp_len_per_layer: Any = None,
+) -> tuple[list[int], list[int]]:
+    """The keys each prefix layer ends with and the tokens each MLP runs on, checked: the
+    flow-matching families' (pi0, SmolVLA) prefix schedules share this reading (None: keys =
+    tokens entering, the last layer K/V only, every other MLP full)."""
+    for name, rows in (("seq_len_per_layer", seq_len_per_layer), ("kv_len_per_layer", kv_len_per_layer),
+                       ("mlp_len_per_layer", mlp_len_per_layer)):
+        if rows is not None and len(rows) != depth:
+            raise ValueError(f"{name} needs {depth} entries (one per prefix layer), got {len(rows)}")
+    if isinstance(views, bool) or not isinstance(views, int) or not 0 <= views <= num_views:
+        raise ValueError(f"views must be an integer in [0, {num_views}], got {views!r}")
+    keys = list(kv_len_per_layer) if kv_len_per_layer is not None else list(seq_len_per_layer)
+    mlps = list(mlp_len_per_layer) if mlp_len_per_layer is not None else [*seq_len_per_layer[:-1], 0]
+    bad = [i for i, (n, m) in enumerate(zip(seq_len_per_layer, mlps)) if m > n]
+    if bad:
+        raise ValueError(f"layer(s) {bad} have more MLP tokens than tokens entering them: mlp_len_per_layer must be "
+                         "<= seq_len_per_layer (0 = K/V only)")
+    return keys, mlps
